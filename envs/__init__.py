@@ -1,0 +1,1 @@
+"""Env physics and sensing: terrain, depth camera, elevation map, the Lite3 MJX env."""

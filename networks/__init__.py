@@ -1,0 +1,1 @@
+"""Learnable parts: delta-rule operators, backbones, estimator, actor and critic."""
