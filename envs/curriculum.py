@@ -1,0 +1,91 @@
+"""Per-environment terrain curriculum (legged_gym's rule) for the forward-then-backward task.
+
+Each environment owns a lane (level, terrain type). When its episode ends it moves one level up
+if it covered most of both the commanded forward and backward distance without falling, one level
+down if it covered little on average, and stays otherwise. Environments that solve the top level
+are sent to a uniformly random level, so the hardest lanes never hold the whole population.
+The type column never changes (types are spread evenly over environments at init).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from envs.terrain import TerrainConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class CurriculumConfig:
+    """Thresholds on the covered fraction of the commanded distance (per phase, in [0, 1])."""
+
+    promote_threshold: float = 0.8  # both phases must reach this fraction (and no fall)
+    demote_threshold: float = 0.4  # the mean of the two phases below this: one level down
+    max_init_level: int = 4  # initial levels are uniform in [0, max_init_level]
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.promote_threshold <= 1.0:
+            raise ValueError(
+                f"CurriculumConfig.promote_threshold={self.promote_threshold!r}: must be in (0, 1]"
+            )
+        if not 0.0 <= self.demote_threshold < self.promote_threshold:
+            raise ValueError(
+                f"CurriculumConfig.demote_threshold={self.demote_threshold!r}: must be in "
+                f"[0, promote_threshold={self.promote_threshold})"
+            )
+        if self.max_init_level < 0:
+            raise ValueError(
+                f"CurriculumConfig.max_init_level={self.max_init_level!r}: must be >= 0"
+            )
+
+
+def tiny_config() -> CurriculumConfig:
+    """Start everyone at level 0 (tests and the tiny terrain's two levels)."""
+    return CurriculumConfig(max_init_level=0)
+
+
+class CurriculumState(NamedTuple):
+    """Lane of each environment: level int32 [N] (row along x), terrain_type int32 [N] (column)."""
+
+    level: jax.Array
+    terrain_type: jax.Array
+
+
+def init_curriculum(
+    rng: jax.Array, num_envs: int, cfg: CurriculumConfig, terrain_cfg: TerrainConfig
+) -> CurriculumState:
+    """Types spread evenly (env i gets type i mod n_types), levels uniform in [0, max_init_level]."""
+    top = min(cfg.max_init_level, terrain_cfg.num_levels - 1)
+    level = jax.random.randint(rng, (num_envs,), 0, top + 1, dtype=jnp.int32)
+    terrain_type = jnp.arange(num_envs, dtype=jnp.int32) % terrain_cfg.num_types
+    return CurriculumState(level=level, terrain_type=terrain_type)
+
+
+def update_curriculum(
+    state: CurriculumState,
+    done: jax.Array,
+    forward_progress: jax.Array,
+    backward_progress: jax.Array,
+    rng: jax.Array,
+    cfg: CurriculumConfig,
+    num_levels: int,
+    fell: jax.Array | None = None,
+) -> CurriculumState:
+    """New lanes [N] for environments whose episode is `done` [N]; others keep theirs.
+
+    forward_progress, backward_progress [N]: distance covered in each phase divided by the
+    commanded distance of that phase (a robot that fell mid-way reports what it had covered).
+    fell [N] bool (optional): terminated by a fall; blocks promotion.
+    """
+    fwd = jnp.clip(forward_progress, 0.0, 1.0)
+    bwd = jnp.clip(backward_progress, 0.0, 1.0)
+    ok = jnp.ones_like(done, dtype=bool) if fell is None else ~fell
+    promote = done & ok & (fwd >= cfg.promote_threshold) & (bwd >= cfg.promote_threshold)
+    demote = done & ~promote & (0.5 * (fwd + bwd) < cfg.demote_threshold)
+    level = state.level + promote.astype(jnp.int32) - demote.astype(jnp.int32)
+    random_level = jax.random.randint(rng, level.shape, 0, num_levels, dtype=jnp.int32)
+    level = jnp.where(level >= num_levels, random_level, jnp.maximum(level, 0))
+    return CurriculumState(level=level.astype(jnp.int32), terrain_type=state.terrain_type)
