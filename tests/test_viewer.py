@@ -1,0 +1,289 @@
+"""The viser viewer: geometry against references, the scene built from a recording, exports, and
+a real headless Chromium that loads the page, moves the frame slider and sees the canvas change."""
+
+from __future__ import annotations
+
+import io
+import shutil
+import time
+
+import msgspec
+import mujoco
+import numpy as np
+import pytest
+import zstandard
+
+from lf2wb_jax import viewer
+from lf2wb_jax.recording import DRAWABLE_GEOM_TYPES
+from tests.test_recording import _quat_to_mat, synthetic_recording
+
+G = mujoco.mjtGeom
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture(scope="module")
+def rec():
+    return synthetic_recording(num_frames=12)
+
+
+@pytest.fixture
+def server():
+    srv = viser_server()
+    yield srv
+    srv.stop()
+
+
+def viser_server():
+    import viser
+
+    return viser.ViserServer(host="127.0.0.1", port=viewer.free_port(), verbose=False)
+
+
+def _volume(verts: np.ndarray, faces: np.ndarray) -> float:
+    """Signed volume by the divergence theorem: positive only for a closed, outward-wound mesh."""
+    v = verts[faces].astype(np.float64)
+    return float(np.einsum("fi,fi->f", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6)
+
+
+@pytest.mark.parametrize(
+    ("geom_type", "size", "volume", "on_surface"),
+    [
+        (G.mjGEOM_BOX, (0.1, 0.2, 0.3), 8 * 0.1 * 0.2 * 0.3,
+         lambda v: np.isclose(np.abs(v / [0.1, 0.2, 0.3]).max(1), 1)),
+        (G.mjGEOM_SPHERE, (0.2, 0, 0), 4 / 3 * np.pi * 0.2**3,
+         lambda v: np.isclose(np.linalg.norm(v, axis=1), 0.2)),
+        (G.mjGEOM_ELLIPSOID, (0.1, 0.2, 0.3), 4 / 3 * np.pi * 0.1 * 0.2 * 0.3,
+         lambda v: np.isclose(((v / [0.1, 0.2, 0.3]) ** 2).sum(1), 1)),
+        (G.mjGEOM_CAPSULE, (0.05, 0.2, 0), np.pi * 0.05**2 * 0.4 + 4 / 3 * np.pi * 0.05**3,
+         lambda v: np.isclose(np.linalg.norm(v - np.clip(v * [0, 0, 1], -0.2, 0.2), axis=1), 0.05)),
+        (G.mjGEOM_CYLINDER, (0.05, 0.1, 0), np.pi * 0.05**2 * 0.2,
+         lambda v: np.isclose(np.linalg.norm(v[:, :2], axis=1), 0.05) | np.isclose(np.abs(v[:, 2]), 0.1)),
+    ],
+)  # fmt: skip
+def test_primitive_meshes_are_closed_outward_and_on_the_surface(
+    geom_type, size, volume, on_surface
+):
+    verts, faces = viewer.primitive_mesh(int(geom_type), np.array(size), segments=48)
+    assert verts.dtype == np.float32 and faces.dtype == np.int32 and faces.max() < len(verts)
+    # Polygonal approximations of curved surfaces are inscribed: a little less volume, never more.
+    assert 0.97 * volume <= _volume(verts, faces) <= volume * (1 + 1e-5)
+    used = np.unique(faces)
+    assert np.all(on_surface(verts[used].astype(np.float64)))
+
+
+def test_every_drawable_type_has_a_mesh_and_others_are_refused():
+    for t in DRAWABLE_GEOM_TYPES:
+        verts, faces = viewer.primitive_mesh(t, np.array([0.1, 0.1, 0.1]))
+        assert _volume(verts, faces) > 0
+    with pytest.raises(ValueError, match="not a drawable primitive"):
+        viewer.primitive_mesh(int(G.mjGEOM_PLANE), np.ones(3))
+
+
+def test_terrain_mesh_is_the_surface_height_at_collides_with():
+    from envs import terrain as terrain_lib
+
+    rng = np.random.default_rng(3)
+    heights = rng.uniform(0, 0.5, size=(6, 9)).astype(np.float32)
+    origin, res = np.array([1.0, -2.0]), 0.1
+    verts, faces = viewer.terrain_mesh(heights, origin, res)
+    assert faces.shape == (2 * 5 * 8, 3)
+    np.testing.assert_allclose(verts[2 * 9 + 7], [1.0 + 0.7, -2.0 + 0.2, heights[2, 7]], atol=1e-6)
+    tri = verts[faces].astype(np.float64)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert np.all(normals[:, 2] > 0)  # the top side faces up
+    # A vertical ray through random points hits the mesh at envs.terrain.height_at's height.
+    xy = origin + rng.uniform(0, [8 * res, 5 * res], size=(200, 2))
+    hits = np.full(len(xy), np.nan)
+    for t in tri:
+        a, b, c = t[:, :2]
+        m = np.stack([b - a, c - a], -1)
+        uv = np.linalg.solve(m, (xy - a).T).T
+        inside = (uv >= -1e-9).all(1) & (uv.sum(1) <= 1 + 1e-9)
+        hits[inside] = t[0, 2] + uv[inside] @ np.array([t[1, 2] - t[0, 2], t[2, 2] - t[0, 2]])
+    terrain = terrain_lib.Terrain(heights=heights, origin=tuple(origin), resolution=res)
+    expected = np.asarray(terrain_lib.height_at(terrain, xy.astype(np.float32)))
+    np.testing.assert_allclose(hits, expected, atol=1e-5)
+
+
+def test_frame_view_puts_camera_map_and_text_where_the_recording_says(rec):
+    t = 9  # a backward frame
+    view = viewer.frame_view(rec, t)
+    r_cam = _quat_to_mat(rec.camera_quat[t])  # env camera: looks along +x, y left, z up
+    r_cv = _quat_to_mat(view.camera_wxyz)  # viser/OpenCV: z forward, x right, y down
+    np.testing.assert_allclose(r_cv[:, 2], r_cam[:, 0], atol=1e-6)
+    np.testing.assert_allclose(r_cv[:, 0], -r_cam[:, 1], atol=1e-6)
+    np.testing.assert_allclose(r_cv[:, 1], -r_cam[:, 2], atol=1e-6)
+    # Map points: the map frame's pose applied to the local points gives the world positions.
+    yaw = rec.base_yaw[t]
+    world = rec.base_pos[t] + view.map_true_points @ _quat_to_mat(view.map_wxyz).T
+    offsets = rec.map_offsets.reshape(-1, 2)
+    np.testing.assert_allclose(
+        world[:, 0],
+        rec.base_pos[t, 0] + np.cos(yaw) * offsets[:, 0] - np.sin(yaw) * offsets[:, 1],
+        atol=1e-5,
+    )
+    np.testing.assert_allclose(
+        world[:, 2], rec.base_pos[t, 2] + rec.map_true[t].reshape(-1), atol=1e-5
+    )
+    err = np.abs(rec.map_pred[t] - rec.map_true[t])
+    assert view.map_rmse == pytest.approx(float(np.sqrt((err**2).mean())), rel=1e-5)
+    worst, best = np.argmax(err), np.argmin(err)  # red-ish for the worst cell, greener for the best
+    assert view.map_pred_colors[worst, 0] >= view.map_pred_colors[best, 0]
+    assert view.depth_rgb.shape == (*rec.depth.shape[1:], 3) and view.depth_rgb.dtype == np.uint8
+    assert "backward" in view.text and "ends at t = 0.22 s (timeout)" in view.text
+    assert "ended: timeout" in viewer.frame_text(rec, 11) and "forward" in viewer.frame_text(rec, 0)
+    with pytest.raises(IndexError, match="outside the recording's 12 frames"):
+        viewer.frame_view(rec, 12)
+
+
+def test_scene_has_a_handle_per_body_and_geom_and_shows_every_frame(rec, server):
+    scene = viewer.RolloutScene(server, rec)
+    assert scene.num_frames == rec.num_frames == 12
+    assert len(scene.bodies) == rec.num_bodies == 17
+    assert len(scene.geoms) == len(rec.geom_type)
+    assert scene.frame == 0 and scene.frame_slider.max == 11
+    for t in (5, 11, 0):
+        scene.show(t)
+        assert scene.frame == t and scene.frame_slider.value == t
+        for k, body in enumerate(scene.bodies):
+            np.testing.assert_allclose(body.position, rec.body_pos[t, k], atol=1e-6)
+            np.testing.assert_allclose(body.wxyz, rec.body_quat[t, k], atol=1e-6)
+        np.testing.assert_allclose(scene.map_frame.position, rec.base_pos[t], atol=1e-6)
+        np.testing.assert_allclose(
+            scene.map_pred.points[:, 2], rec.map_pred[t].reshape(-1), atol=2e-3
+        )
+    scene.frame_slider.value = 7  # what a browser's slider does: the callback applies the frame
+    assert scene.frame == 7
+    scene.playing = True  # playback advances by speed * elapsed / dt frames
+    scene.speed.value = 4.0
+    import threading
+
+    stop = threading.Event()
+    runner = threading.Thread(target=scene.run, args=(stop,), daemon=True)
+    runner.start()
+    time.sleep(0.3)
+    stop.set()
+    runner.join(5)
+    assert scene.frame != 7
+
+
+def test_scene_without_prediction_draws_only_the_truth(server):
+    scene = viewer.RolloutScene(server, synthetic_recording(num_frames=3, with_pred=False))
+    assert scene.map_pred is None
+    scene.show(2)
+    assert scene.frame == 2
+
+
+def test_export_writes_a_viser_recording_and_a_standalone_html(rec, tmp_path):
+    path = viewer.export(rec, tmp_path / "ep.viser", stride=2)
+    raw = path.read_bytes()
+    inner = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(raw[8:])).read()
+    assert len(inner) == int.from_bytes(raw[:8], "little")
+    n = int.from_bytes(inner[:8], "little")
+    payload = msgspec.msgpack.decode(inner[8 : 8 + n])
+    assert payload["durationSeconds"] == pytest.approx(6 * 2 * rec.dt)
+    names = {m[1].get("name") for m in payload["messages"]}
+    assert {"/terrain", "/depth_camera", "/elevation_map/predicted"} <= names
+    html = viewer.export(rec, tmp_path / "ep.html").read_text()
+    assert "window.__VISER_EMBED_DATA__=" in html and html.rstrip().endswith("</html>")
+    with pytest.raises(ValueError, match=r"\.viser or \.html"):
+        viewer.export(rec, tmp_path / "ep.mp4")
+
+
+def test_viewer_args_are_validated(tmp_path):
+    with pytest.raises(ValueError, match="give one, not both"):
+        viewer.ViewerArgs(run_dir=tmp_path, replay=tmp_path / "a.npz")
+    with pytest.raises(ValueError, match="delta must be in"):
+        viewer.ViewerArgs(delta=1.5)
+    with pytest.raises(ValueError, match="port must be"):
+        viewer.ViewerArgs(port=0)
+    with pytest.raises(ValueError, match="export must end in"):
+        viewer.ViewerArgs(export=tmp_path / "a.gif")
+    with pytest.raises(ValueError, match="nothing to do"):
+        viewer.ViewerArgs(no_serve=True)
+
+
+def test_cli_replays_a_saved_recording_and_exports(rec, tmp_path):
+    saved = rec.save(tmp_path / "ep.npz")
+    args = viewer.ViewerArgs(
+        replay=saved, export=tmp_path / "ep.html", record=tmp_path / "copy.npz", no_serve=True
+    )
+    viewer.main(args)
+    assert (tmp_path / "ep.html").stat().st_size > 0 and (tmp_path / "copy.npz").is_file()
+
+
+def _png_to_array(png: bytes) -> np.ndarray:
+    import matplotlib.image
+
+    return (matplotlib.image.imread(io.BytesIO(png), format="png")[..., :3] * 255).astype(np.int16)
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(
+    CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
+)
+def test_headless_chromium_loads_the_scene_and_the_slider_changes_it(rec):
+    from playwright.sync_api import sync_playwright
+
+    # "simple" lighting: software WebGL would spend ~30 s prefiltering the HDR environment map.
+    server, scene = viewer.serve(rec, host="127.0.0.1", port=viewer.free_port(), lighting="simple")
+    args = [
+        "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
+        "--enable-unsafe-swiftshader", "--disable-background-networking",
+        "--disable-component-update", "--no-first-run",
+    ]  # fmt: skip
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=args)
+            try:
+                page = browser.new_page(viewport={"width": 960, "height": 540})
+                page.set_default_timeout(60_000)
+                page.goto(f"http://127.0.0.1:{server.get_port()}")
+                canvas = page.locator("canvas").first
+                canvas.wait_for()
+                # Loaded: the GUI was built from the server's messages and the client is known.
+                page.get_by_text("Frame", exact=True).wait_for()
+                deadline = time.monotonic() + 60
+                while not server.get_clients() and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                # Compare only the 3D view: left of the GUI panel, which shows frame text too.
+                panel_x = int(page.get_by_text("Timeline", exact=True).bounding_box()["x"]) - 20
+                crop = (slice(160, None), slice(0, panel_x))  # below the "software WebGL" toast
+                first = _wait_for_drawn(canvas, crop, deadline)
+                assert first.std() > 5 and len(np.unique(first.reshape(-1, 3), axis=0)) > 20
+                slider = page.get_by_role("slider").first  # the frame slider comes first
+                slider.focus()
+                page.keyboard.press("End")  # the slider's own keyboard handling: to the last frame
+                while scene.frame != rec.num_frames - 1 and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                assert scene.frame == rec.num_frames - 1
+                page.get_by_text("ended: timeout").wait_for()
+                second = _wait_for_change(canvas, crop, first, deadline)
+                changed = np.abs(second - first).max(-1) > 30
+                assert changed.mean() > 0.002  # the robot moved (and the camera followed it)
+            finally:
+                browser.close()
+    finally:
+        server.stop()
+
+
+def _shot(canvas, crop) -> np.ndarray:
+    return _png_to_array(canvas.screenshot())[crop]
+
+
+def _wait_for_drawn(canvas, crop, deadline: float) -> np.ndarray:
+    """Screenshots of the canvas until it shows more than one colour (WebGL has drawn)."""
+    while True:
+        shot = _shot(canvas, crop)
+        if shot.std() > 5 or time.monotonic() > deadline:
+            time.sleep(1.0)  # let the remaining meshes and point clouds arrive
+            return _shot(canvas, crop)
+        time.sleep(0.5)
+
+
+def _wait_for_change(canvas, crop, before: np.ndarray, deadline: float) -> np.ndarray:
+    while True:
+        time.sleep(0.5)
+        shot = _shot(canvas, crop)
+        if (np.abs(shot - before).max(-1) > 30).mean() > 0.002 or time.monotonic() > deadline:
+            return shot
