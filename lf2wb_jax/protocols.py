@@ -1,0 +1,320 @@
+"""The paper's forward/backward evaluation protocols, the success function and their statistics.
+
+Everything here is small, pure and host-side (NumPy): the schedules are consumed by `scripted.py`,
+`memory_bench.py` and `evaluate.py`, and the statistics by their tables. One protocol is a forward
+phase of `forward_s` seconds followed by a backward phase of `backward_s` seconds along the same
+lane, without turning (paper, Sec. IV-A). Step `t` of a rollout is in the backward phase exactly
+when `t >= forward_steps`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+# The paper's difficulty levels (Table I columns).
+DELTAS: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8)
+# Success needs the backward travel to reach this fraction of the commanded backward distance.
+SUCCESS_FRACTION = 0.9
+# Two-sided 95% normal quantile, Phi^-1(0.975).
+Z_95 = 1.959963984540054
+CONTROL_DT = 0.02  # seconds; the env's 50 Hz control step
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """One forward -> backward schedule: `forward_s` seconds forward, then `backward_s` back."""
+
+    name: str
+    forward_s: float
+    backward_s: float
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            raise ValueError(f"Protocol.name must be non-empty, got {self.name!r}")
+        if not (self.forward_s > 0 and math.isfinite(self.forward_s)):
+            raise ValueError(f"Protocol.forward_s must be > 0, got {self.forward_s!r}")
+        if not (self.backward_s > 0 and math.isfinite(self.backward_s)):
+            raise ValueError(f"Protocol.backward_s must be > 0, got {self.backward_s!r}")
+
+    @property
+    def label(self) -> str:
+        """Header in the paper's style, e.g. 'P1 (F10s->B10s)'."""
+        return f"{self.name} (F{self.forward_s:g}s->B{self.backward_s:g}s)"
+
+    def schedule(self, dt: float = CONTROL_DT) -> Schedule:
+        """The protocol in control steps of `dt` seconds."""
+        return Schedule.from_protocol(self, dt)
+
+
+def _steps(seconds: float, dt: float, what: str) -> int:
+    """Whole control steps in `seconds`; refuses durations that are not a multiple of `dt`."""
+    n = round(seconds / dt)
+    if n < 1 or abs(n * dt - seconds) > 1e-6 * max(1.0, seconds):
+        raise ValueError(f"{what}={seconds!r} s is not a positive multiple of dt={dt!r} s")
+    return n
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """A protocol in control steps: steps [0, forward_steps) forward, then backward_steps back."""
+
+    protocol: Protocol
+    dt: float
+    forward_steps: int
+    backward_steps: int
+
+    @classmethod
+    def from_protocol(cls, protocol: Protocol, dt: float = CONTROL_DT) -> Schedule:
+        """Convert seconds to steps (both durations must be multiples of `dt`)."""
+        if not dt > 0:
+            raise ValueError(f"Schedule.dt must be > 0, got {dt!r}")
+        return cls(
+            protocol,
+            dt,
+            _steps(protocol.forward_s, dt, f"{protocol.name}.forward_s"),
+            _steps(protocol.backward_s, dt, f"{protocol.name}.backward_s"),
+        )
+
+    @property
+    def total_steps(self) -> int:
+        """Length of the whole rollout in control steps."""
+        return self.forward_steps + self.backward_steps
+
+    def phase(self, t: np.ndarray | int) -> np.ndarray:
+        """Phase of step(s) `t` (int, any shape; jnp arrays too): int32, 0 forward, 1 backward."""
+        t = np.asarray(t) if isinstance(t, int) else t
+        return (t >= self.forward_steps).astype(np.int32)
+
+    def phases(self) -> np.ndarray:
+        """Phase of every step, int32 [total_steps]."""
+        return self.phase(np.arange(self.total_steps))
+
+    def commanded_vx(self, forward_speed: float, backward_speed: float) -> np.ndarray:
+        """Commanded body-x velocity per step, m/s [total_steps]: +forward, then -backward speed."""
+        if forward_speed < 0 or backward_speed < 0:
+            raise ValueError(
+                f"speeds are magnitudes, got forward={forward_speed!r} backward={backward_speed!r}"
+            )
+        return np.where(self.phases() == 0, forward_speed, -backward_speed).astype(np.float32)
+
+
+def paper_protocols(p5_backward_s: float = 30.0) -> dict[str, Protocol]:
+    """P1-P5 in seconds. P5's backward time is 30 s in Table I's header, 20 s in the text's list."""
+    return {
+        "P1": Protocol("P1", 10.0, 10.0),
+        "P2": Protocol("P2", 20.0, 10.0),
+        "P3": Protocol("P3", 20.0, 20.0),
+        "P4": Protocol("P4", 30.0, 10.0),
+        "P5": Protocol("P5", 30.0, p5_backward_s),
+    }
+
+
+PROTOCOLS: Mapping[str, Protocol] = paper_protocols()
+
+
+def get_protocols(
+    names: str | Iterable[str] | None = None,
+    durations: Mapping[str, tuple[float, float]] | None = None,
+    p5_backward_s: float = 30.0,
+) -> list[Protocol]:
+    """Select protocols by name ('P1,P3' or a list; None = all five), durations overridable.
+
+    `durations` maps a name to (forward_s, backward_s); a name not in P1-P5 is allowed only there,
+    which defines a custom protocol.
+    """
+    table = paper_protocols(p5_backward_s)
+    for name, (fwd, bwd) in (durations or {}).items():
+        table[name] = Protocol(name, float(fwd), float(bwd))
+    if names is None:
+        return list(table.values())
+    if isinstance(names, str):
+        names = [n.strip() for n in names.split(",") if n.strip()]
+    out = []
+    for name in names:
+        key = name.upper() if name.upper() in table else name
+        if key not in table:
+            raise ValueError(f"unknown protocol {name!r}; known: {', '.join(table)}")
+        out.append(table[key])
+    if not out:
+        raise ValueError("no protocol selected")
+    return out
+
+
+def parse_deltas(deltas: str | Sequence[float] | None) -> tuple[float, ...]:
+    """Difficulty levels from '0.2,0.4' or a sequence (None = the paper's four); each in (0, 1]."""
+    if deltas is None:
+        return DELTAS
+    if isinstance(deltas, str):
+        deltas = [float(d) for d in deltas.split(",") if d.strip()]
+    out = tuple(float(d) for d in deltas)
+    if not out:
+        raise ValueError("no difficulty delta selected")
+    for d in out:
+        if not 0.0 < d <= 1.0:
+            raise ValueError(f"difficulty delta must be in (0, 1], got {d!r}")
+    return out
+
+
+# ----------------------------------------------------------------------------- success
+
+
+def backward_travel(x: np.ndarray, forward_steps: int) -> np.ndarray:
+    """Distance travelled backward, metres [...]: x at the end of the forward phase minus final x.
+
+    `x` [..., T] is the base position along the lane's forward axis *after* each step, so
+    `x[..., forward_steps - 1]` is where the backward phase begins.
+    """
+    x = np.asarray(x, np.float64)
+    return x[..., forward_steps - 1] - x[..., -1]
+
+
+def success(
+    terminated: np.ndarray,
+    x: np.ndarray,
+    commanded_vx: np.ndarray,
+    forward_steps: int,
+    dt: float = CONTROL_DT,
+    fraction: float = SUCCESS_FRACTION,
+) -> np.ndarray:
+    """The paper's success, bool [...]: no termination in the whole protocol, and backward travel
+    of at least `fraction` of the commanded backward distance.
+
+    terminated [..., T] bool (a fall or a forbidden contact at step t; time-outs are not
+    terminations), x [..., T] base position along the lane after each step (m), commanded_vx
+    [..., T] or [T] (m/s, negative when backward), forward_steps: where the backward phase starts.
+    """
+    terminated = np.asarray(terminated, bool)
+    if terminated.shape[-1] <= forward_steps:
+        raise ValueError(
+            f"trajectory of {terminated.shape[-1]} steps has no backward phase "
+            f"(forward_steps={forward_steps})"
+        )
+    cmd = np.asarray(commanded_vx, np.float64)[..., forward_steps:]
+    commanded_distance = np.sum(np.maximum(-cmd, 0.0), axis=-1) * dt
+    travelled = backward_travel(x, forward_steps)
+    return (~terminated.any(axis=-1)) & (travelled >= fraction * commanded_distance)
+
+
+# ----------------------------------------------------------------------------- intervals
+
+
+def wilson_interval(
+    successes: np.ndarray | int, trials: np.ndarray | int, z: float = Z_95
+) -> tuple[np.ndarray, np.ndarray]:
+    """Wilson score interval (lo, hi) of a binomial proportion, fractions in [0, 1]."""
+    k = np.asarray(successes, np.float64)
+    n = np.asarray(trials, np.float64)
+    if np.any(n <= 0) or np.any(k < 0) or np.any(k > n):
+        raise ValueError(f"need 0 <= successes <= trials and trials > 0, got {k!r} / {n!r}")
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    # At k = 0 or k = n an endpoint is exactly 0 or 1; rounding would otherwise leave 1 - 1e-16.
+    lo = np.where(k == 0, 0.0, np.clip(centre - half, 0.0, 1.0))
+    hi = np.where(k == n, 1.0, np.clip(centre + half, 0.0, 1.0))
+    return lo, hi
+
+
+def trials_for_half_width(half_width: float = 0.05, z: float = Z_95) -> int:
+    """Fewest trials for which every Wilson interval (any success count) is within +-half_width."""
+    if not 0.0 < half_width < 0.5:
+        raise ValueError(f"half_width must be in (0, 0.5), got {half_width!r}")
+    # The widest interval is at p = 1/2; the normal approximation is a safe lower start.
+    n = max(1, int((z / (2 * half_width)) ** 2) - 10)
+    while True:
+        lo, hi = wilson_interval(np.arange(n + 1), n, z)
+        if np.max(hi - lo) / 2 <= half_width:
+            return n
+        n += 1
+
+
+# ----------------------------------------------------------------------------- RMSE
+
+
+def map_rmse(pred: np.ndarray, target: np.ndarray, axes: tuple[int, ...] = (-2, -1)) -> np.ndarray:
+    """RMSE over the map cells (default the last two axes), metres: [..., H, W] -> [...]."""
+    err = np.asarray(pred, np.float64) - np.asarray(target, np.float64)
+    return np.sqrt(np.mean(err * err, axis=axes))
+
+
+def pooled_rmse(rmse_t: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """RMSE pooled over steps (and trials): sqrt of the mean squared per-step RMSE where `mask`.
+
+    Pooling squares (not a mean of RMSEs) makes it the RMSE over every map cell of every step
+    selected, since each step has the same number of cells. NaN where nothing is selected.
+    """
+    sq = np.square(np.asarray(rmse_t, np.float64))
+    m = (
+        np.ones(sq.shape, bool)
+        if mask is None
+        else np.broadcast_to(np.asarray(mask, bool), sq.shape)
+    )
+    m = m & np.isfinite(sq)
+    return float(np.sqrt(sq[m].mean())) if m.any() else float("nan")
+
+
+def mean_trace(rmse_t: np.ndarray, alive: np.ndarray | None = None) -> np.ndarray:
+    """Mean over trials of per-step RMSE traces [N, T] -> [T], skipping steps after a fall.
+
+    Where no trial is alive the trace is NaN, so a plotted curve stops there (paper, Fig. 3).
+    """
+    r = np.asarray(rmse_t, np.float64)
+    a = np.isfinite(r) if alive is None else (np.asarray(alive, bool) & np.isfinite(r))
+    count = a.sum(axis=0)
+    total = np.where(a, r, 0.0).sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+# ----------------------------------------------------------------------------- figure
+
+
+def plot_backward_traces(
+    path: str | Path,
+    traces: Mapping[tuple[str, str, float], np.ndarray],
+    protocols: Sequence[Protocol],
+    deltas: Sequence[float],
+    labels: Sequence[str],
+    dt: float = CONTROL_DT,
+    title: str | None = None,
+) -> None:
+    """The paper's Fig. 3 as a grid (rows delta, columns protocol): mean map RMSE against time
+    since the backward phase began, one curve per label. traces[(label, protocol, delta)] is
+    [N, T_b] per-trial RMSE (m), NaN after a fall, so a curve stops where every trial has fallen.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(
+        len(deltas),
+        len(protocols),
+        figsize=(3.2 * len(protocols), 2.4 * len(deltas)),
+        squeeze=False,
+        sharey=True,
+    )
+    for i, d in enumerate(deltas):
+        for j, p in enumerate(protocols):
+            ax = axes[i][j]
+            for label in labels:
+                trace = mean_trace(np.atleast_2d(traces[(label, p.name, d)]))
+                ax.plot(np.arange(trace.size) * dt, trace, label=label, lw=1.2)
+            ax.set_title(f"{p.label}, δ={d:g}", fontsize=8)
+            ax.grid(alpha=0.3)
+            if i == len(deltas) - 1:
+                ax.set_xlabel("time since backward start (s)")
+            if j == 0:
+                ax.set_ylabel("map RMSE (m)")
+    axes[0][0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,224 @@
+"""Policy evaluation end to end: a real tiny checkpoint (trainer's API, `train.load_policy`) run
+in a stand-in env whose outcomes are crafted, so the table's success rates are known exactly."""
+
+from __future__ import annotations
+
+import csv
+import os
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import State
+
+from envs import randomize
+from lf2wb_jax import evaluate as E
+from lf2wb_jax import protocols as P
+
+SCHEDULE_S = (0.2, 0.2)  # forward, backward seconds: 10 + 10 steps
+
+
+class CraftedEnv:
+    """The Lite3Env interface evaluate uses, with scripted outcomes per lane (`terrain_type`):
+    lane 0 tracks the command exactly (success), lane 1 walks back only half the commanded
+    distance (failure) and touches the terrain in the backward phase, lane 2 terminates at its
+    12th step (failure) at level 0 only. Obs have the real env's shapes."""
+
+    action_size = 12
+
+    def __init__(self, cfg) -> None:
+        self.cfg = cfg
+        self.dt = cfg.control.dt
+        self.forward_steps = round(cfg.command.t_forward / self.dt)
+        self.steps = self.forward_steps + round(cfg.command.t_backward / self.dt)
+        cam = cfg.camera
+        self.depth_shape = (cam.height, cam.width)
+        self.num_params = randomize.params_vector(
+            randomize.sample_params(
+                jax.random.PRNGKey(0), cfg.randomization, cfg.control.n_substeps
+            ),
+            cfg.control.n_substeps,
+        ).shape[0]
+        from envs.elevation import map_shape
+
+        self.map_shape = map_shape(cfg.map)
+
+    def _obs(self, info):
+        return {
+            "proprio": jnp.zeros(45).at[42].set(info["command"][0]),
+            "depth": jnp.ones(self.depth_shape),
+            "depth_age": jnp.float32(0.0),
+            "privileged": {
+                "map": jnp.zeros(self.map_shape),
+                "base_vel": jnp.zeros(3),
+                "foot_contact": jnp.ones(4),
+                "params": jnp.zeros(self.num_params),
+            },
+        }
+
+    def _command(self, step):
+        return jnp.stack([jnp.where(step >= self.forward_steps, -0.5, 0.5), 0.0, 0.0])
+
+    def reset_on_lane(self, rng, level, terrain_type, clock, render=True):
+        info = {
+            "step": jnp.int32(0),
+            "phase": jnp.int32(0),
+            "command": self._command(0),
+            "truncation": jnp.float32(0.0),
+            "termination_cause": jnp.int32(0),
+            "lane": jnp.asarray(terrain_type, jnp.int32),
+            "level": jnp.asarray(level, jnp.int32),
+        }
+        pipe = SimpleNamespace(qpos=jnp.zeros(19))
+        return State(
+            pipe,
+            self._obs(info),
+            jnp.float32(0),
+            jnp.float32(0),
+            {"body_collisions": jnp.float32(0)},
+            info,
+        )
+
+    def step(self, state, action):
+        info = dict(state.info)
+        step = info["step"] + 1
+        backward = info["phase"] == 1
+        speed = jnp.where(backward & (info["lane"] == 1), 0.5, 1.0)
+        x = state.pipeline_state.qpos[0] + speed * info["command"][0] * self.dt
+        terminated = (info["lane"] == 2) & (info["level"] == 0) & (step == 12)
+        timeout = step >= self.steps
+        info.update(
+            step=step,
+            phase=(step >= self.forward_steps).astype(jnp.int32),
+            truncation=(timeout & ~terminated).astype(jnp.float32),
+            termination_cause=jnp.where(terminated, 3, 0).astype(jnp.int32),
+        )
+        info["command"] = self._command(step)
+        collide = backward & (info["lane"] == 1)
+        pipe = SimpleNamespace(qpos=state.pipeline_state.qpos.at[0].set(x))
+        return state.replace(
+            pipeline_state=pipe,
+            obs=self._obs(info),
+            done=(terminated | timeout).astype(jnp.float32),
+            metrics={"body_collisions": collide.astype(jnp.float32)},
+            info=info,
+        )
+
+
+jax.tree_util.register_pytree_node(
+    SimpleNamespace, lambda s: ((s.qpos,), None), lambda _, c: SimpleNamespace(qpos=c[0])
+)
+
+
+def _cfg(**kw):
+    base = dict(
+        protocols=("P1",),
+        durations=(("P1", *SCHEDULE_S),),
+        deltas=(0.2, 0.8),
+        trials=6,
+        lanes_per_delta=3,
+        batch=4,  # two batches: 4 + 2 (padded to 4)
+    )
+    base.update(kw)
+    return E.EvalConfig(**base)
+
+
+def test_evaluate_run_counts_crafted_outcomes(tiny_run_dir):
+    cfg = _cfg()
+    policy, cells = E.evaluate_run(
+        tiny_run_dir, cfg, log=lambda s: None, make_env=lambda n, c: CraftedEnv(c)
+    )
+    assert policy.config.backbone in (
+        "deltanet",
+        "gated_deltanet",
+        "linear_attention",
+        "lstm",
+        "transformer_xl",
+    )
+    assert [(c.protocol.name, c.delta) for c in cells] == [("P1", 0.2), ("P1", 0.8)]
+    lanes = np.arange(6) % 3
+    # Level 0: lanes 0 succeed, lanes 1 walk back half way, lanes 2 terminate; level 1: lanes 2 succeed.
+    np.testing.assert_array_equal(cells[0].success, lanes == 0)
+    np.testing.assert_array_equal(cells[1].success, lanes != 1)
+    np.testing.assert_array_equal(cells[0].backward_collision, lanes == 1)
+    np.testing.assert_array_equal(cells[0].collision_steps, np.where(lanes == 1, 10, 0))
+    np.testing.assert_array_equal(cells[0].causes, np.where(lanes == 2, 3, 0))
+    np.testing.assert_array_equal(cells[1].causes, np.zeros(6))
+    rate, lo, hi = cells[0].rate()
+    ref_lo, ref_hi = P.wilson_interval(2, 6)
+    assert rate == pytest.approx(100 * 2 / 6)
+    assert (lo, hi) == pytest.approx((100 * ref_lo, 100 * ref_hi))
+    # RMSE traces stop where a trial terminated (step 12 is after the switch at step 10).
+    assert np.isnan(cells[0].rmse[2, 12:]).all() and np.isfinite(cells[0].rmse[2, :12]).all()
+    assert np.isfinite(cells[1].rmse).all()
+
+
+def test_main_writes_the_promised_files_side_by_side(tiny_run_dir, tmp_path, monkeypatch):
+    monkeypatch.setattr(E.registry, "make", lambda name, config: CraftedEnv(config))
+    import shutil
+
+    second = tmp_path / "second_run"
+    shutil.copytree(tiny_run_dir, second)
+    out = tmp_path / "cmp"
+    args = [str(tiny_run_dir), str(second), "--protocols", "P1", "--durations", "P1=0.2,0.2",
+            "--deltas", "0.2,0.8", "--trials", "3", "--lanes-per-delta", "3", "--out-dir", str(out)]  # fmt: skip
+    paths = E.main(args)
+    for run in (tiny_run_dir, second):
+        for name in (
+            "evaluation.md",
+            "evaluation.csv",
+            "evaluation_traces.npz",
+            "evaluation_rmse.png",
+        ):
+            assert (run / "eval" / name).stat().st_size > 0
+    assert paths["markdown"] == out / "comparison.md"
+    rows = list(csv.DictReader(paths["csv"].open()))
+    assert len(rows) == 4  # 2 runs x 1 protocol x 2 deltas
+    assert {r["protocol"] for r in rows} == {"P1"} and {float(r["delta"]) for r in rows} == {
+        0.2,
+        0.8,
+    }
+    assert [int(r["successes"]) for r in rows] == [1, 2, 1, 2] and {r["trials"] for r in rows} == {
+        "3"
+    }
+    md = paths["markdown"].read_text()
+    assert "P1 δ=0.2" in md and "33.3 [" in md and "66.7 [" in md and md.count("(second_run)") == 3
+    assert (out / "comparison_rmse.png").stat().st_size > 0
+
+
+def test_bad_input_is_a_clear_error(tmp_path, capsys):
+    empty = tmp_path / "empty_run"
+    empty.mkdir()
+    with pytest.raises(FileNotFoundError, match="no complete checkpoint"):
+        E.evaluate_run(empty, _cfg(), log=lambda s: None)
+    with pytest.raises(FileNotFoundError, match="no such run directory"):
+        E.evaluate_run(tmp_path / "missing", _cfg(), log=lambda s: None)
+    with pytest.raises(SystemExit) as err:
+        E.main([str(empty), "--protocols", "P1"])
+    assert err.value.code == 2 and "no complete checkpoint" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown protocol 'P7'"):
+        E.EvalConfig(protocols=("P1", "P7"))
+    with pytest.raises(SystemExit):
+        E.main([str(empty), "--protocols", "P7"])
+    assert "unknown protocol 'P7'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="trials"):
+        E.EvalConfig(trials=0)
+
+
+def test_default_trials_bound_every_interval_to_five_points():
+    n = E.EvalConfig().trials
+    lo, hi = P.wilson_interval(np.arange(n + 1), n)
+    assert np.max(hi - lo) / 2 <= 0.05
+
+
+@pytest.mark.skipif(
+    not os.environ.get("LF2WB_EVAL_REAL_ENV"),
+    reason="compiles the MJX rollout of the real tiny env (~3 min on 2 CPU cores); "
+    "set LF2WB_EVAL_REAL_ENV=1 to run it",
+)
+def test_evaluate_real_tiny_env(tiny_run_dir):
+    _, cells = E.evaluate_run(tiny_run_dir, _cfg(trials=2, lanes_per_delta=2, batch=2), log=print)
+    assert len(cells) == 2 and all(c.n == 2 for c in cells)
+    assert all(np.isfinite(c.rmse[:, 0]).all() for c in cells)

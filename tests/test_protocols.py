@@ -1,0 +1,146 @@
+"""Protocol schedules, the success function, Wilson intervals and RMSE helpers (pure NumPy)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from lf2wb_jax import protocols as P
+
+PAPER_SECONDS = {"P1": (10, 10), "P2": (20, 10), "P3": (20, 20), "P4": (30, 10), "P5": (30, 30)}
+
+
+@pytest.mark.parametrize("name", list(PAPER_SECONDS))
+def test_schedule_switches_at_the_right_step(name):
+    fwd_s, bwd_s = PAPER_SECONDS[name]
+    sched = P.get_protocols(name)[0].schedule(dt=0.02)
+    assert (sched.forward_steps, sched.backward_steps) == (fwd_s * 50, bwd_s * 50)
+    phases = sched.phases()
+    assert phases.shape == (sched.total_steps,)
+    # Exactly one switch, from 0 to 1, at the first step past the forward time.
+    switch = np.flatnonzero(np.diff(phases))
+    assert switch.tolist() == [fwd_s * 50 - 1]
+    assert phases[0] == 0 and phases[-1] == 1
+    vx = sched.commanded_vx(0.6, 0.4)
+    ref = np.where(np.arange(sched.total_steps) < fwd_s * 50, 0.6, -0.4)
+    np.testing.assert_allclose(vx, ref, rtol=1e-6)
+    assert int(sched.phase(fwd_s * 50 - 1)) == 0 and int(sched.phase(fwd_s * 50)) == 1
+
+
+def test_configurable_durations_and_p5_variant():
+    assert P.get_protocols("P5", p5_backward_s=20.0)[0].backward_s == 20.0
+    (p2,) = P.get_protocols(["p2"], durations={"P2": (4.0, 2.0)})
+    sched = p2.schedule(dt=0.1)
+    assert (sched.forward_steps, sched.backward_steps) == (40, 20)
+    (custom,) = P.get_protocols("X", durations={"X": (0.5, 0.3)})
+    assert custom.schedule(0.02).total_steps == 40
+    assert [p.name for p in P.get_protocols()] == ["P1", "P2", "P3", "P4", "P5"]
+    assert P.get_protocols("P1")[0].label == "P1 (F10s->B10s)"
+
+
+def test_bad_protocol_input_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown protocol 'P9'"):
+        P.get_protocols("P1,P9")
+    with pytest.raises(ValueError, match="forward_s"):
+        P.Protocol("P1", 0.0, 10.0)
+    with pytest.raises(ValueError, match="not a positive multiple of dt"):
+        P.Protocol("Q", 0.03, 1.0).schedule(dt=0.02)
+    with pytest.raises(ValueError, match="delta"):
+        P.parse_deltas("0.2,1.5")
+    assert P.parse_deltas("0.2, 0.8") == (0.2, 0.8)
+
+
+def _walk(sched, v_f=0.5, v_b=0.5, back_fraction=1.0, dt=0.02):
+    """Base x after each step for a robot that tracks the forward command and covers
+    `back_fraction` of the backward one."""
+    vx = np.where(sched.phases() == 0, v_f, -v_b * back_fraction)
+    return np.cumsum(vx * dt), sched.commanded_vx(v_f, v_b)
+
+
+def test_success_on_crafted_trajectories():
+    sched = P.Protocol("T", 1.0, 1.0).schedule(0.02)  # 50 + 50 steps
+    T, n_f = sched.total_steps, sched.forward_steps
+    none = np.zeros(T, bool)
+    x, cmd = _walk(sched)
+    assert P.success(none, x, cmd, n_f)
+    np.testing.assert_allclose(P.backward_travel(x, n_f), 0.5 * 50 * 0.02, rtol=1e-12)
+    # A termination anywhere (forward phase included) fails the trial.
+    for t in (3, n_f - 1, n_f, T - 1):
+        term = none.copy()
+        term[t] = True
+        assert not P.success(term, x, cmd, n_f)
+    # 90% of the commanded backward distance is the threshold.
+    assert P.success(none, *_walk(sched, back_fraction=0.91), n_f)
+    assert not P.success(none, *_walk(sched, back_fraction=0.89), n_f)
+    # Standing still or walking forward in the backward phase is a failure.
+    assert not P.success(none, *_walk(sched, back_fraction=0.0), n_f)
+    assert not P.success(none, *_walk(sched, back_fraction=-1.0), n_f)
+    # Batched: [N, T] trajectories with a shared [T] command.
+    xs = np.stack([_walk(sched, back_fraction=f)[0] for f in (1.0, 0.5, 0.95)])
+    terms = np.stack([none, none, none])
+    np.testing.assert_array_equal(P.success(terms, xs, cmd, n_f), [True, False, True])
+    with pytest.raises(ValueError, match="no backward phase"):
+        P.success(none[:n_f], x[:n_f], cmd[:n_f], n_f)
+
+
+def _wilson_reference(k, n, z=P.Z_95):
+    """Wilson endpoints as the roots in p of (k/n - p)^2 = z^2 p (1 - p) / n."""
+    ph = k / n
+    a = 1 + z * z / n
+    b = -(2 * ph + z * z / n)
+    c = ph * ph
+    roots = np.sort(np.real(np.roots([a, b, c])))
+    return roots[0], roots[-1]
+
+
+@given(n=st.integers(1, 2000), frac=st.floats(0, 1))
+def test_wilson_interval_matches_quadratic_roots(n, frac):
+    k = int(round(frac * n))
+    lo, hi = P.wilson_interval(k, n)
+    ref_lo, ref_hi = _wilson_reference(k, n)
+    np.testing.assert_allclose([lo, hi], [ref_lo, ref_hi], atol=1e-9)
+    assert 0.0 <= lo <= k / n <= hi <= 1.0
+
+
+def test_trials_for_half_width_is_the_smallest_sufficient_n():
+    def widest(n):
+        return max(np.subtract(*_wilson_reference(k, n)[::-1]) / 2 for k in range(n + 1))
+
+    n = P.trials_for_half_width(0.05)
+    assert widest(n) <= 0.05 < widest(n - 1)
+    n10 = P.trials_for_half_width(0.1)
+    assert widest(n10) <= 0.1 < widest(n10 - 1)
+    with pytest.raises(ValueError, match="half_width"):
+        P.trials_for_half_width(0.0)
+    with pytest.raises(ValueError, match="successes"):
+        P.wilson_interval(5, 3)
+
+
+def test_rmse_helpers_against_numpy_loops():
+    rng = np.random.default_rng(0)
+    pred, target = rng.normal(size=(2, 3, 7, 5, 4))
+    rmse = P.map_rmse(pred, target)
+    assert rmse.shape == (3, 7)
+    for i in range(3):
+        for t in range(7):
+            sq = [(pred[i, t, a, b] - target[i, t, a, b]) ** 2 for a in range(5) for b in range(4)]
+            assert rmse[i, t] == pytest.approx(np.sqrt(sum(sq) / len(sq)), rel=1e-12)
+    mask = rng.random((3, 7)) < 0.6
+    cells = [
+        (pred[i, t] - target[i, t]).ravel() ** 2 for i in range(3) for t in range(7) if mask[i, t]
+    ]
+    assert P.pooled_rmse(rmse, mask) == pytest.approx(np.sqrt(np.concatenate(cells).mean()))
+    assert np.isnan(P.pooled_rmse(rmse, np.zeros((3, 7), bool)))
+    # Mean trace over trials skips dead steps and is NaN where every trial has fallen.
+    alive = np.ones((3, 7), bool)
+    alive[0, 4:] = False
+    alive[1:, 5:] = False
+    trace = P.mean_trace(rmse, alive)
+    for t in range(7):
+        vals = [rmse[i, t] for i in range(3) if alive[i, t]]
+        if vals:
+            assert trace[t] == pytest.approx(sum(vals) / len(vals))
+        else:
+            assert np.isnan(trace[t])
