@@ -1,0 +1,310 @@
+"""The training configuration: env + estimator + policy + PPO + run, presets, overrides, CLI.
+
+    cfg = make_config("tiny", backbone="lstm", overrides={"ppo.learning_rate": 3e-4})
+    python train.py --preset paper --backbone gated_deltanet --ppo.num-envs 2048
+
+Every part is a frozen dataclass validated when built (a ValueError that names the field), so
+bad input fails before any compilation or compute.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from envs import registry as env_registry
+from envs.elevation import map_shape
+from envs.lite3 import EnvConfig
+from lf2wb_jax.ppo import PPOConfig
+from lf2wb_jax.ppo import tiny_config as tiny_ppo_config
+from networks import actor_critic as actor_critic_lib
+from networks import estimator as estimator_lib
+from networks.actor_critic import ActorCriticConfig
+from networks.backbones import BACKBONES
+from networks.estimator import EstimatorConfig
+
+PRESETS: tuple[str, ...] = ("tiny", "paper")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What a run does around the algorithm: length, seed, where it writes, how it checkpoints."""
+
+    env_name: str = "lite3_fwdbwd"
+    seed: int = 0
+    iterations: int = 1500  # PPO updates (each num_envs x window_length env steps)
+    run_dir: str | None = None  # None: runs/<date>-<time>-<backbone>-s<seed>
+    resume: bool = False  # continue from the run dir's latest complete checkpoint
+    checkpoint_every: int = 50  # iterations between checkpoints (and one at the end)
+    keep_checkpoints: int = 3
+    log_every: int = 1  # iterations between JSONL/TensorBoard rows
+    progress: bool = True  # tqdm progress bar
+    tensorboard: bool = True
+    distributed: bool = False  # jax.distributed.initialize() first (multi-host)
+    num_devices: int | None = None  # local data-parallel devices (None: all)
+    # XLA backend optimisation off: ~2.5x faster compiles, slower steps (the CPU tiny preset,
+    # where compiling dominates); never for timing runs.
+    fast_compile: bool = False
+
+    def __post_init__(self) -> None:
+        if self.env_name not in env_registry.names():
+            raise ValueError(
+                f"run.env_name must be one of {env_registry.names()}, got {self.env_name!r}"
+            )
+        for name in ("iterations", "checkpoint_every", "keep_checkpoints", "log_every"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"run.{name} must be a positive integer, got {value!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"run.seed must be a non-negative integer, got {self.seed!r}")
+        if self.num_devices is not None and self.num_devices < 1:
+            raise ValueError(f"run.num_devices must be >= 1 or None, got {self.num_devices!r}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The whole run: defaults are the paper preset (see `paper_config` / `tiny_config`)."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    policy: ActorCriticConfig = field(default_factory=ActorCriticConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def __post_init__(self) -> None:
+        if self.backbone not in BACKBONES:
+            raise ValueError(
+                f"estimator.backbone.kind must be one of {BACKBONES}, got {self.backbone!r}"
+            )
+        env_map = tuple(map_shape(self.env.map))
+        if tuple(self.estimator.map_shape) != env_map:
+            raise ValueError(
+                f"estimator.map_shape={tuple(self.estimator.map_shape)} must equal the env's map "
+                f"shape {env_map} (from env.map)"
+            )
+        if self.estimator.max_depth != self.env.camera.max_range:
+            raise ValueError(
+                f"estimator.max_depth={self.estimator.max_depth} must equal "
+                f"env.camera.max_range={self.env.camera.max_range}"
+            )
+
+    @property
+    def backbone(self) -> str:
+        """The estimator's sequence-model kind ("deltanet", "lstm", ...)."""
+        return self.estimator.backbone.kind
+
+    @property
+    def env_steps_per_iteration(self) -> int:
+        """Environment steps collected by one update (num_envs x window_length)."""
+        return self.ppo.num_envs * self.ppo.window_length
+
+
+def paper_config() -> TrainConfig:
+    """The paper preset: 4096 envs, K = 320, 20 s forward-then-backward episodes."""
+    return TrainConfig()
+
+
+def tiny_config() -> TrainConfig:
+    """The CPU preset: a handful of envs, short windows and episodes; finishes in minutes."""
+    env = env_registry.tiny_config("lite3_fwdbwd")
+    return TrainConfig(
+        env=env,
+        estimator=dataclasses.replace(estimator_lib.tiny_config(), map_shape=map_shape(env.map)),
+        policy=actor_critic_lib.tiny_config(),
+        ppo=tiny_ppo_config(),
+        run=RunConfig(iterations=20, checkpoint_every=5, fast_compile=True),
+    )
+
+
+def default_preset() -> str:
+    """ "paper" where an accelerator is present (GPU/TPU), "tiny" on a CPU-only machine."""
+    return "paper" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "tiny"
+
+
+def preset_config(name: str) -> TrainConfig:
+    """The named preset ("tiny" or "paper")."""
+    if name == "tiny":
+        return tiny_config()
+    if name == "paper":
+        return paper_config()
+    raise ValueError(f"unknown preset {name!r}; presets: {PRESETS}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Overrides by dotted name, dict round trips
+# ----------------------------------------------------------------------------------------------
+
+
+def replace_path(cfg: Any, path: str, value: Any) -> Any:
+    """`cfg` with the field at dotted `path` ("ppo.learning_rate") replaced (validated again)."""
+    head, _, rest = path.partition(".")
+    if not dataclasses.is_dataclass(cfg):
+        raise ValueError(f"config field {path!r}: {type(cfg).__name__} has no fields")
+    names = [f.name for f in dataclasses.fields(cfg)]
+    if head not in names:
+        raise ValueError(f"unknown config field {head!r} in {type(cfg).__name__}; fields: {names}")
+    if rest:
+        value = replace_path(getattr(cfg, head), rest, value)
+    return dataclasses.replace(cfg, **{head: value})
+
+
+def apply_overrides(cfg: TrainConfig, overrides: Mapping[str, Any]) -> TrainConfig:
+    """Apply {"dotted.name": value} overrides in order; unknown names raise ValueError."""
+    for path, value in overrides.items():
+        try:
+            cfg = replace_path(cfg, path, value)
+        except ValueError as err:
+            raise ValueError(f"override {path}={value!r}: {err}") from None
+    return cfg
+
+
+def make_config(
+    preset: str | None = None,
+    backbone: str | None = None,
+    seed: int | None = None,
+    run_dir: str | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> TrainConfig:
+    """A preset (default: `default_preset()`) with the common options and dotted overrides."""
+    cfg = preset_config(preset or default_preset())
+    common: dict[str, Any] = {}
+    if backbone is not None:
+        if backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {backbone!r}; backbones: {BACKBONES}")
+        common["estimator.backbone.kind"] = backbone
+    if seed is not None:
+        common["run.seed"] = seed
+    if run_dir is not None:
+        common["run.run_dir"] = str(run_dir)
+    return apply_overrides(cfg, {**common, **dict(overrides or {})})
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """The config as nested JSON-able dicts (tuples become lists in JSON)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _coerce(tp: Any, value: Any) -> Any:
+    """Rebuild `value` (from JSON) as type `tp`: dataclasses recursively, lists as tuples."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None:
+            return None
+        options = [a for a in typing.get_args(tp) if a is not type(None)]
+        for option in options:
+            if dataclasses.is_dataclass(option) and isinstance(value, Mapping):
+                return from_dict(option, value)
+        return _coerce(options[0], value) if len(options) == 1 else _tuples(value)
+    if dataclasses.is_dataclass(tp) and isinstance(value, Mapping):
+        return from_dict(tp, value)
+    return _tuples(value)
+
+
+def _tuples(value: Any) -> Any:
+    if isinstance(value, list | tuple):
+        return tuple(_tuples(v) for v in value)
+    return value
+
+
+def from_dict(cls: type, data: Mapping[str, Any]) -> Any:
+    """Inverse of `to_dict` for dataclass `cls`; unknown keys raise ValueError."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no fields {unknown}")
+    return cls(**{k: _coerce(hints[k], v) for k, v in data.items()})
+
+
+def save_config(cfg: TrainConfig, path: str | Path, preset: str | None = None) -> None:
+    """Write the resolved config as JSON (with the preset it started from)."""
+    payload = {"preset": preset, "config": to_dict(cfg)}
+    Path(path).write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Read a config written by `save_config` (or a bare `to_dict` JSON)."""
+    data = json.loads(Path(path).read_text())
+    return from_dict(TrainConfig, data.get("config", data))
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line (tyro)
+# ----------------------------------------------------------------------------------------------
+
+
+def _preset_arg(argv: Sequence[str]) -> tuple[str | None, list[str]]:
+    """Split `--preset NAME` / `--preset=NAME` off argv (it picks the defaults tyro shows)."""
+    rest, preset, it = [], None, iter(argv)
+    for arg in it:
+        if arg == "--preset":
+            preset = next(it, None)
+            if preset is None:
+                raise ValueError("--preset needs a value: " + ", ".join(PRESETS))
+        elif arg.startswith("--preset="):
+            preset = arg.split("=", 1)[1]
+        else:
+            rest.append(arg)
+    return preset, rest
+
+
+def _shortcut(rest: list[str], flag: str) -> tuple[str | None, list[str]]:
+    out, value, i = [], None, 0
+    while i < len(rest):
+        arg = rest[i]
+        if arg == flag:
+            if i + 1 >= len(rest):
+                raise ValueError(f"{flag} needs a value")
+            value, i = rest[i + 1], i + 2
+            continue
+        if arg.startswith(flag + "="):
+            value = arg.split("=", 1)[1]
+        else:
+            out.append(arg)
+        i += 1
+    return value, out
+
+
+def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str]:
+    """Parse the training command line into (config, preset name).
+
+    `--preset tiny|paper` picks the defaults (default: `default_preset()`); `--backbone`,
+    `--seed`, `--run-dir` and `--resume` are shortcuts for their config fields; every other
+    field is `--<section>.<field>` (e.g. `--ppo.learning-rate 3e-4`, `--env.command.t-forward 8`).
+    """
+    import sys
+
+    import tyro
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    preset, rest = _preset_arg(argv)
+    preset = preset or default_preset()
+    backbone, rest = _shortcut(rest, "--backbone")
+    seed, rest = _shortcut(rest, "--seed")
+    run_dir, rest = _shortcut(rest, "--run-dir")
+    resume = "--resume" in rest
+    rest = [a for a in rest if a != "--resume"]
+    base = make_config(
+        preset, backbone=backbone, seed=None if seed is None else int(seed), run_dir=run_dir
+    )
+    if resume:
+        base = apply_overrides(base, {"run.resume": True})
+    cfg = tyro.cli(
+        TrainConfig,
+        default=base,
+        args=rest,
+        prog="train.py",
+        description=(
+            "Train the LF2WB estimator + policy with windowed PPO. Shortcuts: --preset tiny|paper, "
+            f"--backbone {{{','.join(BACKBONES)}}}, --seed N, --run-dir DIR, --resume."
+        ),
+    )
+    return cfg, preset

@@ -1,0 +1,749 @@
+"""Windowed recurrent PPO with a jointly trained estimator (the paper's "Training Details").
+
+One update = one rollout window of K steps per environment with the estimator in `step` mode,
+then epochs x minibatches over ENVIRONMENTS; each minibatch replays its whole windows with the
+backbone's `sequence` form from the window-start estimator state (stored, stop_gradient). The
+estimator state is carried from window to window and zeroed at episode starts (reset_t =
+done_{t-1}). Loss = PPO clip + c_V value + entropy bonus + alpha (lambda_m map MSE + lambda_v vel MSE).
+
+Everything here is a pure function of a `TrainState`; `make_train_step` returns `init_fn` and an
+`update_fn` that runs data parallel with `jax.shard_map` over a mesh axis of environments (params
+replicated, gradients and statistics averaged over the global batch).
+
+Minibatch composition is device-count independent: environment i belongs to minibatch
+(i mod num_minibatches) and only the order of the minibatches is shuffled each epoch (rsl_rl's
+recurrent generator does not shuffle environments either: they are exchangeable samples). With
+a contiguous split of environments over devices this gives each device an equal share of every
+minibatch, so 1 and D devices compute the same update to floating-point tolerance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any, Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from lf2wb_jax import normalizer as nz
+
+ENV_AXIS = "envs"
+DEPLOYABLE_KEYS = ("proprio", "depth", "depth_age")
+_LOG_2PI = float(jnp.log(2.0 * jnp.pi))
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO + estimator-loss hyperparameters (legged_gym / PIE-style defaults; K = 320 as in the paper)."""
+
+    num_envs: int = 4096
+    window_length: int = 320  # K, control steps per rollout window (6.4 s at 50 Hz)
+    num_epochs: int = 5
+    num_minibatches: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    value_coef: float = 1.0  # c_V
+    entropy_coef: float = 0.01  # c_H
+    clip_value_loss: bool = True  # rsl_rl's clipped value loss
+    normalize_advantages: bool = True  # over the whole window (global batch)
+    learning_rate: float = 1e-3
+    lr_schedule: Literal["fixed", "adaptive"] = "adaptive"
+    desired_kl: float = 0.01  # target of the adaptive-KL schedule
+    lr_min: float = 1e-5
+    lr_max: float = 1e-2
+    max_grad_norm: float = 1.0
+    est_coef: float = 1.0  # alpha
+    map_coef: float = 1.0  # lambda_m
+    vel_coef: float = 1.0  # lambda_v
+    policy_grad_into_estimator: bool = True  # PPO gradients also shape the estimator
+    normalize_observations: bool = True
+    obs_clip: float = 5.0
+    # Depth is most of a window's memory (48x64 per step): float16 halves it; the rollout feeds
+    # the estimator the same rounded frames the replay sees, so the importance ratio stays exact.
+    depth_dtype: Literal["float32", "float16", "bfloat16"] = "float16"
+
+    def __post_init__(self) -> None:
+        positive_ints = ("num_envs", "window_length", "num_epochs", "num_minibatches")
+        for name in positive_ints:
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"ppo.{name} must be a positive integer, got {value!r}")
+        for name in ("gamma", "gae_lambda"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"ppo.{name} must be in [0, 1], got {value!r}")
+        for name in ("clip_eps", "learning_rate", "desired_kl", "lr_min", "lr_max"):
+            value = getattr(self, name)
+            if not value > 0.0:
+                raise ValueError(f"ppo.{name} must be > 0, got {value!r}")
+        for name in ("value_coef", "entropy_coef", "est_coef", "map_coef", "vel_coef"):
+            value = getattr(self, name)
+            if not value >= 0.0:
+                raise ValueError(f"ppo.{name} must be >= 0, got {value!r}")
+        if not self.max_grad_norm > 0.0:
+            raise ValueError(f"ppo.max_grad_norm must be > 0, got {self.max_grad_norm!r}")
+        if not self.obs_clip > 0.0:
+            raise ValueError(f"ppo.obs_clip must be > 0, got {self.obs_clip!r}")
+        if self.lr_min > self.lr_max:
+            raise ValueError(f"ppo.lr_min ({self.lr_min}) must be <= ppo.lr_max ({self.lr_max})")
+        if self.lr_schedule not in ("fixed", "adaptive"):
+            raise ValueError(
+                f"ppo.lr_schedule must be 'fixed' or 'adaptive', got {self.lr_schedule!r}"
+            )
+        if self.depth_dtype not in ("float32", "float16", "bfloat16"):
+            raise ValueError(
+                f"ppo.depth_dtype must be float32/float16/bfloat16, got {self.depth_dtype!r}"
+            )
+        if self.num_envs % self.num_minibatches:
+            raise ValueError(
+                f"ppo.num_envs ({self.num_envs}) must be divisible by ppo.num_minibatches "
+                f"({self.num_minibatches})"
+            )
+
+
+def tiny_config() -> PPOConfig:
+    """A CPU-sized PPO config: 8 environments, 16-step windows, 2 epochs x 2 minibatches."""
+    return PPOConfig(num_envs=8, window_length=16, num_epochs=2, num_minibatches=2)
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure building blocks (GAE, Gaussian policy, losses)
+# ----------------------------------------------------------------------------------------------
+
+
+def gae(
+    rewards: jax.Array,
+    values: jax.Array,
+    dones: jax.Array,
+    truncations: jax.Array,
+    final_values: jax.Array,
+    last_value: jax.Array,
+    gamma: float,
+    lam: float,
+) -> tuple[jax.Array, jax.Array]:
+    """GAE advantages and return targets, time-major [T, B], with truncation bootstrapping.
+
+    At a step that ended its episode the next value is V(final_obs) if it was a time-out and 0
+    if it was a termination; elsewhere it is the value of the next step (`last_value` [B] after
+    the window). The advantage recursion is cut at every episode end.
+    """
+    dones = dones.astype(values.dtype)
+    truncations = truncations.astype(values.dtype)
+    next_values = jnp.concatenate([values[1:], last_value[None]], axis=0)
+    next_values = jnp.where(dones > 0, truncations * final_values, next_values)
+    deltas = rewards + gamma * next_values - values
+    decay = gamma * lam * (1.0 - dones)
+
+    def _back(acc: jax.Array, x: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
+        delta, d = x
+        acc = delta + d * acc
+        return acc, acc
+
+    _, advantages = jax.lax.scan(_back, jnp.zeros_like(last_value), (deltas, decay), reverse=True)
+    return advantages, advantages + values
+
+
+def gaussian_log_prob(action: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    """Log density of a diagonal Gaussian, summed over the last (action) axis."""
+    z = (action - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * jnp.square(z) - log_std - 0.5 * _LOG_2PI, axis=-1)
+
+
+def gaussian_entropy(log_std: jax.Array) -> jax.Array:
+    """Entropy of a diagonal Gaussian, summed over the last (action) axis."""
+    return jnp.sum(log_std + 0.5 * (1.0 + _LOG_2PI), axis=-1)
+
+
+def gaussian_kl(
+    mean_old: jax.Array, log_std_old: jax.Array, mean_new: jax.Array, log_std_new: jax.Array
+) -> jax.Array:
+    """KL(old || new) of diagonal Gaussians, summed over the last axis (rsl_rl's adaptive-KL term)."""
+    var_old, var_new = jnp.exp(2.0 * log_std_old), jnp.exp(2.0 * log_std_new)
+    return jnp.sum(
+        log_std_new
+        - log_std_old
+        + (var_old + jnp.square(mean_old - mean_new)) / (2.0 * var_new)
+        - 0.5,
+        axis=-1,
+    )
+
+
+class PPOLossTerms(NamedTuple):
+    """Scalar loss terms of one minibatch (already averaged over its steps)."""
+
+    policy: jax.Array  # -E[min(r A, clip(r) A)]
+    value: jax.Array  # E[(V - R)^2] (clipped form when enabled)
+    entropy: jax.Array  # E[H(pi)]
+    clip_fraction: jax.Array  # share of steps where the ratio left [1 - eps, 1 + eps]
+
+
+def ppo_loss_terms(
+    log_prob: jax.Array,
+    old_log_prob: jax.Array,
+    advantages: jax.Array,
+    values: jax.Array,
+    old_values: jax.Array,
+    returns: jax.Array,
+    entropy: jax.Array,
+    clip_eps: float,
+    clip_value_loss: bool,
+) -> PPOLossTerms:
+    """The clipped-surrogate, value and entropy terms; every input has the same shape [...]."""
+    ratio = jnp.exp(log_prob - old_log_prob)
+    surrogate = jnp.minimum(
+        ratio * advantages, jnp.clip(ratio, 1 - clip_eps, 1 + clip_eps) * advantages
+    )
+    value_err = jnp.square(values - returns)
+    if clip_value_loss:
+        clipped = old_values + jnp.clip(values - old_values, -clip_eps, clip_eps)
+        value_err = jnp.maximum(value_err, jnp.square(clipped - returns))
+    return PPOLossTerms(
+        policy=-jnp.mean(surrogate),
+        value=jnp.mean(value_err),
+        entropy=jnp.mean(entropy),
+        clip_fraction=jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32)),
+    )
+
+
+def adapt_learning_rate(lr: jax.Array, kl: jax.Array, cfg: PPOConfig) -> jax.Array:
+    """rsl_rl's adaptive schedule: lr / 1.5 if KL > 2 kl*, lr * 1.5 if 0 < KL < kl* / 2."""
+    if cfg.lr_schedule == "fixed":
+        return lr
+    lr = jnp.where(kl > 2.0 * cfg.desired_kl, jnp.maximum(cfg.lr_min, lr / 1.5), lr)
+    return jnp.where(
+        (kl < 0.5 * cfg.desired_kl) & (kl > 0.0), jnp.minimum(cfg.lr_max, lr * 1.5), lr
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# State and rollout data
+# ----------------------------------------------------------------------------------------------
+
+
+class TrainState(NamedTuple):
+    """Everything a run needs to continue exactly (checkpointed as one pytree).
+
+    Per-environment leaves lead with the global env axis [N, ...] (sharded over the mesh).
+    """
+
+    params: Any  # {"estimator": ..., "actor_critic": ...}
+    opt_state: Any
+    normaliser: nz.NormaliserState  # {"proprio": [D_o], "params": [P]} statistics
+    env_state: Any  # brax State[N] (includes the curriculum state in its info)
+    est_state: Any  # estimator state at the start of the next window, [N, ...] leaves
+    prev_done: jax.Array  # [N] bool: reset flag of the next window's first step
+    episode_return: jax.Array  # [N] float32 running return of the current episode
+    episode_length: jax.Array  # [N] float32 running length (steps) of the current episode
+    action_keys: jax.Array  # [N, 2] uint32 per-env sampling keys (device-count independent)
+    rng: jax.Array  # [2] uint32, replicated: minibatch order
+    learning_rate: jax.Array  # [] float32 (moved by the adaptive-KL schedule)
+    iteration: jax.Array  # [] int32 updates done
+
+
+class Window(NamedTuple):
+    """One rollout window, time-major [K, B, ...]; `est_start` leads with [B, ...]."""
+
+    obs: Any  # raw deployable + privileged obs (depth stored in ppo.depth_dtype)
+    reset: jax.Array  # [K, B] bool, reset_t = done_{t-1}
+    action: jax.Array  # [K, B, A]
+    log_prob: jax.Array  # [K, B]
+    action_mean: jax.Array  # [K, B, A]
+    action_log_std: jax.Array  # [K, B, A]
+    value: jax.Array  # [K, B]
+    reward: jax.Array  # [K, B]
+    done: jax.Array  # [K, B]
+    truncation: jax.Array  # [K, B]
+    final_value: jax.Array  # [K, B] V(final_obs), used where truncation = 1
+    est_start: Any  # estimator state before step 0 (stop_gradient'ed in the loss)
+
+
+class Networks(NamedTuple):
+    """The learnable parts as the contract in docs/architecture.md describes them."""
+
+    estimator: Any
+    actor_critic: Any
+
+
+def deployable(obs: dict) -> dict:
+    """The observation keys the estimator and actor may see (no privileged information)."""
+    return {k: obs[k] for k in DEPLOYABLE_KEYS}
+
+
+def normaliser_inputs(obs: dict) -> dict:
+    """The observation leaves that get running-statistics normalisation."""
+    return {"proprio": obs["proprio"], "params": obs["privileged"]["params"]}
+
+
+def apply_normaliser(state: nz.NormaliserState, obs: dict, cfg: PPOConfig) -> dict:
+    """`obs` with proprio and privileged params normalised (maps and velocities stay in SI units)."""
+    if not cfg.normalize_observations:
+        return obs
+    n = nz.normalise(state, normaliser_inputs(obs), clip=cfg.obs_clip)
+    privileged = dict(obs["privileged"], params=n["params"])
+    return dict(obs, proprio=n["proprio"], privileged=privileged)
+
+
+def _quantise_depth(obs: dict, cfg: PPOConfig) -> dict:
+    """Round depth to the storage dtype (the estimator sees what the replay will see)."""
+    if "depth" not in obs or cfg.depth_dtype == "float32":
+        return obs
+    return dict(obs, depth=obs["depth"].astype(cfg.depth_dtype))
+
+
+def _as_f32_depth(obs: dict) -> dict:
+    return dict(obs, depth=obs["depth"].astype(jnp.float32)) if "depth" in obs else obs
+
+
+def _reduce(x: jax.Array, axis_name: str | None, op: str = "mean") -> jax.Array:
+    if axis_name is None:
+        return x
+    return jax.lax.pmean(x, axis_name) if op == "mean" else jax.lax.psum(x, axis_name)
+
+
+def _all_finite(tree: Any) -> jax.Array:
+    leaves = [
+        jnp.all(jnp.isfinite(x))
+        for x in jax.tree.leaves(tree)
+        if jnp.issubdtype(x.dtype, jnp.inexact)
+    ]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+# ----------------------------------------------------------------------------------------------
+# Policy evaluation shared by rollout and replay
+# ----------------------------------------------------------------------------------------------
+
+
+def policy_values(
+    nets: Networks, params: Any, est_out: Any, nobs: dict
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Actor mean/log_std [.., A] and critic value [..] from normalised obs and estimator output."""
+    ac = nets.actor_critic
+    mean, log_std = ac.actor(params["actor_critic"], est_out.map, est_out.base_vel, nobs["proprio"])
+    log_std = jnp.broadcast_to(log_std, mean.shape)
+    value = critic_value(nets, params, nobs)
+    return mean, log_std, value
+
+
+def critic_value(nets: Networks, params: Any, nobs: dict) -> jax.Array:
+    """V(privileged map, base velocity, proprio, physical params) [..]."""
+    priv = nobs["privileged"]
+    return nets.actor_critic.critic(
+        params["actor_critic"], priv["map"], priv["base_vel"], nobs["proprio"], priv["params"]
+    )
+
+
+def collect_window(
+    cfg: PPOConfig,
+    env: Any,
+    nets: Networks,
+    state: TrainState,
+    axis_name: str | None = None,
+) -> tuple[TrainState, Window, dict]:
+    """Run K steps of all (local) environments; returns the advanced state, the window, metrics.
+
+    The estimator runs in `step` mode from `state.est_state`; the state after the window is
+    carried (stop_gradient) into the next one.
+    """
+    params = jax.lax.stop_gradient(state.params)
+
+    def _one_step(carry: tuple, _: None) -> tuple[tuple, tuple]:
+        env_state, est_state, reset, keys, ep_ret, ep_len = carry
+        obs = _quantise_depth(env_state.obs, cfg)
+        nobs = apply_normaliser(state.normaliser, _as_f32_depth(obs), cfg)
+        est_state, est_out = nets.estimator.step(
+            params["estimator"], est_state, deployable(nobs), reset
+        )
+        mean, log_std, value = policy_values(nets, params, est_out, nobs)
+        split = jax.vmap(jax.random.split)(keys)
+        keys, sample_keys = split[:, 0], split[:, 1]
+        noise = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(sample_keys)
+        action = mean + jnp.exp(log_std) * noise
+        log_prob = gaussian_log_prob(action, mean, log_std)
+        next_state = env.step(env_state, action)
+        done = next_state.done.astype(jnp.float32)
+        truncation = next_state.info["truncation"].astype(jnp.float32)
+        final_nobs = apply_normaliser(state.normaliser, next_state.info["final_obs"], cfg)
+        final_value = critic_value(nets, params, final_nobs)
+        ep_ret = ep_ret + next_state.reward
+        ep_len = ep_len + 1.0
+        finished = (
+            jnp.sum(done),
+            jnp.sum(done * ep_ret),
+            jnp.sum(done * ep_len),
+        )
+        env_metrics = {k: jnp.mean(v) for k, v in next_state.metrics.items()}
+        physics_ok = jnp.all(jnp.isfinite(next_state.reward)) & _all_finite(next_state.obs)
+        ep_ret = ep_ret * (1.0 - done)
+        ep_len = ep_len * (1.0 - done)
+        step_data = (
+            obs,
+            reset,
+            action,
+            log_prob,
+            mean,
+            log_std,
+            value,
+            next_state.reward,
+            done,
+            truncation,
+            final_value,
+        )
+        carry = (next_state, est_state, done > 0, keys, ep_ret, ep_len)
+        return carry, (step_data, finished, env_metrics, physics_ok)
+
+    carry0 = (
+        state.env_state,
+        state.est_state,
+        state.prev_done,
+        state.action_keys,
+        state.episode_return,
+        state.episode_length,
+    )
+    carry, (data, finished, env_metrics, physics_ok) = jax.lax.scan(
+        _one_step, carry0, None, length=cfg.window_length
+    )
+    env_state, est_state, prev_done, keys, ep_ret, ep_len = carry
+    window = Window(*data, est_start=state.est_state)
+    new_state = state._replace(
+        env_state=env_state,
+        est_state=jax.lax.stop_gradient(est_state),
+        prev_done=prev_done,
+        action_keys=keys,
+        episode_return=ep_ret,
+        episode_length=ep_len,
+    )
+    count = _reduce(jnp.sum(finished[0]), axis_name, "sum")
+    safe = jnp.maximum(count, 1.0)
+    metrics = {
+        "rollout/reward_per_step": _reduce(jnp.mean(window.reward), axis_name),
+        "rollout/done_fraction": _reduce(jnp.mean(window.done), axis_name),
+        "rollout/truncation_fraction": _reduce(jnp.mean(window.truncation), axis_name),
+        "episode/count": count,
+        "episode/return": _reduce(jnp.sum(finished[1]), axis_name, "sum") / safe,
+        "episode/length": _reduce(jnp.sum(finished[2]), axis_name, "sum") / safe,
+        "env/physics_finite": _reduce(jnp.all(physics_ok).astype(jnp.float32), axis_name),
+    }
+    for k, v in env_metrics.items():
+        metrics[f"env/{k}"] = _reduce(jnp.mean(v), axis_name)
+    curriculum = env_state.info.get("curriculum") if isinstance(env_state.info, dict) else None
+    level = (
+        curriculum.get("level")
+        if isinstance(curriculum, dict)
+        else getattr(curriculum, "level", None)
+    )
+    if level is not None:
+        metrics["curriculum/level_mean"] = _reduce(jnp.mean(level.astype(jnp.float32)), axis_name)
+    return new_state, window, metrics
+
+
+# ----------------------------------------------------------------------------------------------
+# Optimisation
+# ----------------------------------------------------------------------------------------------
+
+
+class Batch(NamedTuple):
+    """A minibatch of whole windows, batch-major [Bm, K, ...]."""
+
+    obs: Any
+    reset: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    action_mean: jax.Array
+    action_log_std: jax.Array
+    value: jax.Array
+    advantage: jax.Array
+    ret: jax.Array
+    est_start: Any  # [Bm, ...]
+
+
+def minibatch_loss(
+    params: Any,
+    cfg: PPOConfig,
+    nets: Networks,
+    normaliser: nz.NormaliserState,
+    batch: Batch,
+) -> tuple[jax.Array, dict]:
+    """Total loss of one minibatch and its scalar terms; replays windows with `sequence`."""
+    nobs = apply_normaliser(normaliser, _as_f32_depth(batch.obs), cfg)
+    start = jax.lax.stop_gradient(batch.est_start)  # truncated BPTT: nothing flows to window w-1
+    _, est_out = nets.estimator.sequence(params["estimator"], start, deployable(nobs), batch.reset)
+    policy_in = est_out if cfg.policy_grad_into_estimator else jax.lax.stop_gradient(est_out)
+    mean, log_std, value = policy_values(nets, params, policy_in, nobs)
+    log_prob = gaussian_log_prob(batch.action, mean, log_std)
+    terms = ppo_loss_terms(
+        log_prob,
+        batch.log_prob,
+        batch.advantage,
+        value,
+        batch.value,
+        batch.ret,
+        gaussian_entropy(log_std),
+        cfg.clip_eps,
+        cfg.clip_value_loss,
+    )
+    priv = batch.obs["privileged"]
+    map_mse = jnp.mean(jnp.square(est_out.map - priv["map"]))
+    vel_mse = jnp.mean(jnp.square(est_out.base_vel - priv["base_vel"]))
+    est_loss = cfg.map_coef * map_mse + cfg.vel_coef * vel_mse
+    total = (
+        terms.policy
+        + cfg.value_coef * terms.value
+        - cfg.entropy_coef * terms.entropy
+        + cfg.est_coef * est_loss
+    )
+    kl = jnp.mean(gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std))
+    aux = {
+        "loss/total": total,
+        "loss/policy": terms.policy,
+        "loss/value": terms.value,
+        "loss/entropy": terms.entropy,
+        "loss/estimator": est_loss,
+        "loss/map_mse": map_mse,
+        "loss/vel_mse": vel_mse,
+        "ppo/kl": kl,
+        "ppo/clip_fraction": terms.clip_fraction,
+    }
+    return total, aux
+
+
+def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    """Global-norm clipping then Adam's scaling; the (adaptive) learning rate is applied outside."""
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.scale_by_adam(eps=1e-8))
+
+
+def _minibatch(tree: Any, index: jax.Array, num_minibatches: int, time_major: bool) -> Any:
+    """Environments i with i mod num_minibatches == index, as batch-major [Bm, ...]."""
+
+    def _take(x: jax.Array) -> jax.Array:
+        if time_major:
+            t, b = x.shape[:2]
+            y = x.reshape(t, b // num_minibatches, num_minibatches, *x.shape[2:])
+            return jnp.swapaxes(jnp.take(y, index, axis=2), 0, 1)
+        b = x.shape[0]
+        y = x.reshape(b // num_minibatches, num_minibatches, *x.shape[1:])
+        return jnp.take(y, index, axis=1)
+
+    return jax.tree.map(_take, tree)
+
+
+def optimise_window(
+    cfg: PPOConfig,
+    nets: Networks,
+    state: TrainState,
+    window: Window,
+    last_value: jax.Array,
+    axis_name: str | None = None,
+) -> tuple[TrainState, dict]:
+    """GAE, then epochs x minibatches of PPO on one window; returns the new state and metrics."""
+    advantages, returns = gae(
+        window.reward,
+        window.value,
+        window.done,
+        window.truncation,
+        window.final_value,
+        last_value,
+        cfg.gamma,
+        cfg.gae_lambda,
+    )
+    if cfg.normalize_advantages:
+        mean = _reduce(jnp.mean(advantages), axis_name)
+        var = _reduce(jnp.mean(jnp.square(advantages - mean)), axis_name)
+        advantages = (advantages - mean) / (jnp.sqrt(var) + 1e-8)
+    time_major = Batch(
+        obs=window.obs,
+        reset=window.reset,
+        action=window.action,
+        log_prob=window.log_prob,
+        action_mean=window.action_mean,
+        action_log_std=window.action_log_std,
+        value=window.value,
+        advantage=advantages,
+        ret=returns,
+        est_start=None,
+    )
+    tx = make_optimizer(cfg)
+    grad_fn = jax.value_and_grad(minibatch_loss, has_aux=True)
+
+    def _sgd_step(carry: tuple, index: jax.Array) -> tuple[tuple, dict]:
+        params, opt_state, lr = carry
+        batch = _minibatch(time_major, index, cfg.num_minibatches, time_major=True)
+        batch = batch._replace(
+            est_start=_minibatch(window.est_start, index, cfg.num_minibatches, False)
+        )
+        (_, aux), grads = grad_fn(params, cfg, nets, state.normaliser, batch)
+        # Local minibatch shares are equal, so the mean of local means is the global mean.
+        grads = _reduce(grads, axis_name)
+        aux = _reduce(aux, axis_name)
+        lr = adapt_learning_rate(lr, aux["ppo/kl"], cfg)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
+        aux = dict(aux, **{"ppo/grad_norm": optax.tree.norm(grads)})
+        return (params, opt_state, lr), aux
+
+    # Epochs x minibatches as one flat scan (one loop level less to compile): each epoch visits
+    # every minibatch once, in its own random order.
+    rng, epoch_rng = jax.random.split(state.rng)
+    epoch_keys = jax.random.split(epoch_rng, cfg.num_epochs)
+    order = jax.vmap(lambda k: jax.random.permutation(k, cfg.num_minibatches))(epoch_keys).reshape(
+        -1
+    )
+    (params, opt_state, lr), aux = jax.lax.scan(
+        _sgd_step, (state.params, state.opt_state, state.learning_rate), order
+    )
+    metrics = {k: jnp.mean(v) for k, v in aux.items()}
+    # Fresh statistics only after the update: rollout and replay both used the same ones.
+    normaliser = state.normaliser
+    if cfg.normalize_observations:
+        normaliser = nz.update_normaliser(normaliser, normaliser_inputs(window.obs), 2, axis_name)
+    metrics["ppo/learning_rate"] = lr
+    raw = returns - window.value
+    raw_mean = _reduce(jnp.mean(raw), axis_name)
+    metrics["ppo/advantage_std_raw"] = jnp.sqrt(
+        _reduce(jnp.mean(jnp.square(raw - raw_mean)), axis_name)
+    )
+    metrics["params/finite"] = _all_finite(params).astype(jnp.float32)
+    new_state = state._replace(
+        params=params,
+        opt_state=opt_state,
+        normaliser=normaliser,
+        rng=rng,
+        learning_rate=lr,
+        iteration=state.iteration + 1,
+    )
+    return new_state, metrics
+
+
+def update_local(
+    cfg: PPOConfig, env: Any, nets: Networks, state: TrainState, axis_name: str | None = None
+) -> tuple[TrainState, dict]:
+    """One full update on the local shard: rollout window, bootstrap value, optimisation."""
+    state, window, rollout_metrics = collect_window(cfg, env, nets, state, axis_name)
+    nobs = apply_normaliser(state.normaliser, state.env_state.obs, cfg)
+    last_value = critic_value(nets, jax.lax.stop_gradient(state.params), nobs)
+    state, opt_metrics = optimise_window(cfg, nets, state, window, last_value, axis_name)
+    return state, {**rollout_metrics, **opt_metrics}
+
+
+# ----------------------------------------------------------------------------------------------
+# Initialisation and the jitted, sharded entry points
+# ----------------------------------------------------------------------------------------------
+
+
+def init_params(nets: Networks, rng: jax.Array, obs: dict) -> Any:
+    """Parameters of the estimator and actor-critic from one batched example obs [1, ...]."""
+    k_est, k_ac = jax.random.split(rng)
+    return {
+        "estimator": nets.estimator.init(k_est, deployable(obs)),
+        "actor_critic": nets.actor_critic.init(k_ac, obs),
+    }
+
+
+def init_state(cfg: PPOConfig, env: Any, nets: Networks, rng: jax.Array) -> TrainState:
+    """A fresh TrainState for `cfg.num_envs` environments (global, unsharded computation)."""
+    k_env, k_params, k_act, k_rng = jax.random.split(rng, 4)
+    env_state = env.reset(k_env)
+    n = cfg.num_envs
+    lead = jax.tree.leaves(env_state)[0].shape[0]
+    if lead != n:
+        raise ValueError(f"env.reset gave {lead} environments, ppo.num_envs is {n}")
+    example = jax.tree.map(lambda x: x[:1], env_state.obs)
+    params = init_params(nets, k_params, example)
+    opt_state = make_optimizer(cfg).init(params)
+    norm_example = jax.tree.map(lambda x: x[0], normaliser_inputs(env_state.obs))
+    return TrainState(
+        params=params,
+        opt_state=opt_state,
+        normaliser=nz.init_normaliser(norm_example),
+        env_state=env_state,
+        est_state=nets.estimator.initial_state(n),
+        prev_done=jnp.ones((n,), bool),
+        episode_return=jnp.zeros((n,), jnp.float32),
+        episode_length=jnp.zeros((n,), jnp.float32),
+        action_keys=jax.random.split(k_act, n),
+        rng=k_rng,
+        learning_rate=jnp.asarray(cfg.learning_rate, jnp.float32),
+        iteration=jnp.zeros((), jnp.int32),
+    )
+
+
+def state_specs(state: TrainState) -> TrainState:
+    """PartitionSpecs: per-environment fields split over the env axis, the rest replicated."""
+    per_env = P(ENV_AXIS)
+    rep = P()
+    env_fields = (
+        "env_state",
+        "est_state",
+        "prev_done",
+        "episode_return",
+        "episode_length",
+        "action_keys",
+    )
+    return TrainState(
+        **{
+            name: jax.tree.map(lambda _, s=(per_env if name in env_fields else rep): s, value)
+            for name, value in state._asdict().items()
+        }
+    )
+
+
+def state_shardings(state: TrainState, mesh: Mesh) -> TrainState:
+    """NamedShardings of a TrainState on `mesh` (see `state_specs`)."""
+    return jax.tree.map(
+        lambda s: NamedSharding(mesh, s), state_specs(state), is_leaf=lambda x: isinstance(x, P)
+    )
+
+
+def make_train_step(
+    cfg: PPOConfig,
+    env: Any,
+    estimator: Any,
+    actor_critic: Any,
+    mesh: Mesh | None = None,
+    donate: bool = True,
+    local_env: Any | None = None,
+) -> tuple[Callable[[jax.Array], TrainState], Callable[[TrainState], tuple[TrainState, dict]]]:
+    """`(init_fn, update_fn)`: jitted init (rng -> TrainState) and one sharded update.
+
+    `env` is the batched training env over all `cfg.num_envs` (its `reset(rng)` -> State[N]
+    builds the initial state); `local_env` is the same env batched over one device's share
+    (num_envs / devices), whose `step(State[B], action [B, A])` runs inside the update (default
+    `env`, fine when its step does not check the batch size). `mesh` has one axis named "envs"
+    (default: all devices); `num_envs` must split into `num_minibatches` equal shares on every
+    device. `donate` lets the update reuse the input state's buffers.
+    """
+    from lf2wb_jax.sharding import make_mesh
+
+    mesh = mesh if mesh is not None else make_mesh()
+    num_shards = mesh.shape[ENV_AXIS]
+    if cfg.num_envs % (num_shards * cfg.num_minibatches):
+        raise ValueError(
+            f"ppo.num_envs ({cfg.num_envs}) must be divisible by devices x minibatches "
+            f"({num_shards} x {cfg.num_minibatches})"
+        )
+    nets = Networks(estimator=estimator, actor_critic=actor_critic)
+    abstract = jax.eval_shape(functools.partial(init_state, cfg, env, nets), jax.random.PRNGKey(0))
+    shardings = state_shardings(abstract, mesh)
+    specs = state_specs(abstract)
+    init_fn = jax.jit(functools.partial(init_state, cfg, env, nets), out_shardings=shardings)
+
+    local = jax.shard_map(
+        functools.partial(update_local, cfg, local_env or env, nets, axis_name=ENV_AXIS),
+        mesh=mesh,
+        in_specs=(specs,),
+        out_specs=(specs, P()),
+        check_vma=False,
+    )
+    update_fn = jax.jit(
+        local,
+        in_shardings=(shardings,),
+        out_shardings=(shardings, NamedSharding(mesh, P())),
+        donate_argnums=(0,) if donate else (),
+    )
+    return init_fn, update_fn

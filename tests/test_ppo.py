@@ -1,0 +1,296 @@
+"""PPO core: GAE, losses, normaliser against NumPy references; the window carry and replay."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from lf2wb_jax import normalizer as nz
+from lf2wb_jax import ppo
+from tests.fixtures_train import fast_call
+
+# ----------------------------------------------------------------------------------------------
+# NumPy references (written independently of the JAX code: explicit loops)
+# ----------------------------------------------------------------------------------------------
+
+
+def gae_reference(rewards, values, dones, truncs, final_values, last_value, gamma, lam):
+    """Per-env backward loop, episode by episode, the textbook way."""
+    T, B = rewards.shape
+    adv = np.zeros((T, B))
+    for b in range(B):
+        running = 0.0
+        for t in reversed(range(T)):
+            if dones[t, b]:
+                next_v = final_values[t, b] if truncs[t, b] else 0.0
+                running = 0.0  # the next step belongs to another episode
+            else:
+                next_v = values[t + 1, b] if t + 1 < T else last_value[b]
+            delta = rewards[t, b] + gamma * next_v - values[t, b]
+            running = delta + gamma * lam * running
+            adv[t, b] = running
+    return adv, adv + values
+
+
+def ppo_reference(logp, old_logp, adv, v, old_v, ret, ent, eps, clip_v):
+    n = logp.size
+    pol = val = clip = 0.0
+    for i in range(n):
+        r = np.exp(logp.flat[i] - old_logp.flat[i])
+        pol += min(r * adv.flat[i], min(max(r, 1 - eps), 1 + eps) * adv.flat[i])
+        e = (v.flat[i] - ret.flat[i]) ** 2
+        if clip_v:
+            vc = old_v.flat[i] + min(max(v.flat[i] - old_v.flat[i], -eps), eps)
+            e = max(e, (vc - ret.flat[i]) ** 2)
+        val += e
+        clip += abs(r - 1) > eps
+    return -pol / n, val / n, ent.mean(), clip / n
+
+
+def _random_episode_data(rng, T=17, B=5):
+    dones = rng.random((T, B)) < 0.2
+    truncs = dones & (rng.random((T, B)) < 0.5)
+    return (
+        rng.normal(size=(T, B)),
+        rng.normal(size=(T, B)),
+        dones,
+        truncs,
+        rng.normal(size=(T, B)),
+        rng.normal(size=(B,)),
+    )
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gae_matches_numpy_loop(seed):
+    r, v, d, tr, fv, lv = _random_episode_data(np.random.default_rng(seed))
+    adv, ret = ppo.gae(
+        *(jnp.asarray(x, jnp.float32) for x in (r, v, d, tr, fv, lv)), gamma=0.97, lam=0.9
+    )
+    adv_ref, ret_ref = gae_reference(r, v, d, tr, fv, lv, 0.97, 0.9)
+    np.testing.assert_allclose(adv, adv_ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ret, ret_ref, rtol=1e-5, atol=1e-5)
+
+
+def test_truncation_bootstraps_with_final_value_and_termination_does_not():
+    """One env, 3 steps, episode ends at t=1: a time-out bootstraps V(final_obs), a fall does not."""
+    r = jnp.array([[1.0], [2.0], [3.0]])
+    v = jnp.array([[0.5], [0.25], [0.75]])
+    d = jnp.array([[0.0], [1.0], [0.0]])
+    fv = jnp.array([[0.0], [10.0], [0.0]])
+    lv = jnp.array([4.0])
+    g, lam = 0.9, 0.8
+    adv_tr, _ = ppo.gae(r, v, d, d, fv, lv, g, lam)  # truncated at t=1
+    adv_te, _ = ppo.gae(r, v, d, jnp.zeros_like(d), fv, lv, g, lam)  # terminated at t=1
+    np.testing.assert_allclose(adv_tr[1, 0], 2.0 + g * 10.0 - 0.25, rtol=1e-6)
+    np.testing.assert_allclose(adv_te[1, 0], 2.0 - 0.25, rtol=1e-6)
+    # t=2 starts the next episode and bootstraps from the window's last value only.
+    np.testing.assert_allclose(adv_tr[2, 0], 3.0 + g * 4.0 - 0.75, rtol=1e-6)
+    # t=0 sees the episode's own continuation, never the next episode.
+    np.testing.assert_allclose(
+        adv_tr[0, 0], (1.0 + g * 0.25 - 0.5) + g * lam * adv_tr[1, 0], rtol=1e-6
+    )
+
+
+@pytest.mark.parametrize("clip_v", [True, False])
+def test_ppo_loss_terms_match_numpy(clip_v):
+    rng = np.random.default_rng(3)
+    shape = (4, 6)
+    logp, old = rng.normal(size=shape) * 0.3, rng.normal(size=shape) * 0.3
+    adv, v, old_v, ret = (rng.normal(size=shape) for _ in range(4))
+    ent = rng.normal(size=shape)
+    got = ppo.ppo_loss_terms(
+        *(jnp.asarray(x, jnp.float32) for x in (logp, old, adv, v, old_v, ret, ent)),
+        clip_eps=0.2,
+        clip_value_loss=clip_v,
+    )
+    want = ppo_reference(logp, old, adv, v, old_v, ret, ent, 0.2, clip_v)
+    np.testing.assert_allclose(np.array(got), np.array(want), rtol=1e-5, atol=1e-6)
+
+
+def test_gaussian_log_prob_entropy_kl_match_closed_forms():
+    rng = np.random.default_rng(4)
+    a, mu, mu2 = (rng.normal(size=(7, 3)) for _ in range(3))
+    ls, ls2 = rng.normal(size=3) * 0.3, rng.normal(size=3) * 0.3
+    s, s2 = np.exp(ls), np.exp(ls2)
+    logp_ref = np.sum(-((a - mu) ** 2) / (2 * s**2) - np.log(s * np.sqrt(2 * np.pi)), axis=-1)
+    ent_ref = np.sum(0.5 * np.log(2 * np.pi * np.e * s**2))
+    kl_ref = np.sum(np.log(s2 / s) + (s**2 + (mu - mu2) ** 2) / (2 * s2**2) - 0.5, axis=-1)
+    f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+    np.testing.assert_allclose(ppo.gaussian_log_prob(f32(a), f32(mu), f32(ls)), logp_ref, rtol=1e-5)
+    np.testing.assert_allclose(ppo.gaussian_entropy(f32(ls)), ent_ref, rtol=1e-5)
+    np.testing.assert_allclose(
+        ppo.gaussian_kl(f32(mu), f32(ls), f32(mu2), f32(ls2)), kl_ref, rtol=1e-4, atol=1e-6
+    )
+
+
+def test_adaptive_learning_rate_follows_rsl_rl_rule():
+    cfg = ppo.PPOConfig(desired_kl=0.01, lr_min=1e-5, lr_max=1e-2)
+    lr = jnp.asarray(1e-3)
+    np.testing.assert_allclose(ppo.adapt_learning_rate(lr, jnp.asarray(0.05), cfg), 1e-3 / 1.5)
+    np.testing.assert_allclose(ppo.adapt_learning_rate(lr, jnp.asarray(0.001), cfg), 1.5e-3)
+    np.testing.assert_allclose(ppo.adapt_learning_rate(lr, jnp.asarray(0.01), cfg), 1e-3)
+    np.testing.assert_allclose(ppo.adapt_learning_rate(lr, jnp.asarray(0.0), cfg), 1e-3)
+    np.testing.assert_allclose(
+        ppo.adapt_learning_rate(jnp.asarray(1e-2), jnp.asarray(1e-4), cfg), 1e-2
+    )
+    fixed = ppo.PPOConfig(lr_schedule="fixed")
+    np.testing.assert_allclose(ppo.adapt_learning_rate(lr, jnp.asarray(0.5), fixed), 1e-3)
+
+
+def test_normaliser_chunked_updates_equal_numpy_moments():
+    rng = np.random.default_rng(5)
+    data = rng.normal(size=(3, 40, 4)) * np.array([1.0, 10.0, 0.1, 3.0]) + 100.0
+    state = nz.init_normaliser({"x": jnp.zeros(4)})
+    for chunk in data:  # three windows of 40 samples
+        state = nz.update_normaliser(state, {"x": jnp.asarray(chunk[:, None], jnp.float32)}, 2)
+    flat = data.reshape(-1, 4)
+    np.testing.assert_allclose(state.count, 120)
+    np.testing.assert_allclose(state.mean["x"], flat.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(state.var["x"], flat.var(0), rtol=1e-3)
+    y = nz.normalise(state, {"x": jnp.asarray(flat, jnp.float32)}, clip=100.0)["x"]
+    np.testing.assert_allclose(np.mean(y, 0), 0.0, atol=1e-3)
+    np.testing.assert_allclose(np.std(y, 0), 1.0, rtol=1e-3)
+
+
+def test_minibatches_partition_environments_whole_windows():
+    T, B, nmb = 3, 8, 2
+    x = jnp.arange(T * B).reshape(T, B)  # x[t, b] = t * B + b
+    seen = []
+    for j in range(nmb):
+        mb = ppo._minibatch(x, jnp.asarray(j), nmb, time_major=True)  # [B/nmb, T]
+        envs = np.asarray(mb[:, 0])
+        np.testing.assert_array_equal(envs % nmb, j)
+        np.testing.assert_array_equal(mb, envs[:, None] + B * np.arange(T)[None])  # time in order
+        seen += list(envs)
+    assert sorted(seen) == list(range(B))
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("gamma", 1.5),
+        ("num_minibatches", 0),
+        ("clip_eps", 0.0),
+        ("lr_schedule", "cosine"),
+        ("num_envs", 7),
+    ],
+)
+def test_ppo_config_rejects_bad_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        ppo.PPOConfig(**{field: value})
+
+
+# ----------------------------------------------------------------------------------------------
+# The window carry and the replay, on the fake env of tests/fixtures_train.py
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def two_windows(fake_parts):
+    """Two consecutive rollout windows of the fake env (K = 16 > episode length: resets inside)."""
+    env, est, ac = fake_parts
+    cfg = ppo.tiny_config()
+    nets = ppo.Networks(est, ac)
+    state = fast_call(functools.partial(ppo.init_state, cfg, env, nets), jax.random.PRNGKey(0))
+    two = lambda s: (lambda a: (a, collect(a[0])))(collect(s))
+    collect = functools.partial(ppo.collect_window, cfg, env, nets)
+    (state1, w1, _), (_, w2, _) = fast_call(two, state)
+    return cfg, nets, state, state1, w1, w2
+
+
+def test_window_start_state_is_previous_window_end(two_windows):
+    cfg, nets, _, state1, w1, w2 = two_windows
+    # Replaying window 1 in sequence form from its stored start gives window 2's stored start.
+    nobs = ppo.apply_normaliser(
+        state1.normaliser, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), w1.obs), cfg
+    )
+    end, _ = jax.jit(nets.estimator.sequence)(
+        state1.params["estimator"], w1.est_start, ppo.deployable(nobs), w1.reset.T
+    )
+    np.testing.assert_allclose(w2.est_start, end, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(w2.est_start, state1.est_state)
+    assert float(jnp.max(jnp.abs(end))) > 0.0
+
+
+def test_resets_are_previous_dones_and_episodes_end_inside_windows(two_windows):
+    _, _, state0, _, w1, w2 = two_windows
+    np.testing.assert_array_equal(w1.reset[0], state0.prev_done)
+    np.testing.assert_array_equal(w1.reset[1:], w1.done[:-1] > 0)
+    np.testing.assert_array_equal(w2.reset[0], w1.done[-1] > 0)
+    assert w1.done[:-1].sum() > 0 and w1.truncation.sum() > 0
+
+
+def _batch(cfg, nets, state, window):
+    last_value = ppo.critic_value(
+        nets, state.params, ppo.apply_normaliser(state.normaliser, state.env_state.obs, cfg)
+    )
+    adv, ret = ppo.gae(
+        window.reward,
+        window.value,
+        window.done,
+        window.truncation,
+        window.final_value,
+        last_value,
+        cfg.gamma,
+        cfg.gae_lambda,
+    )
+    swap = lambda x: jnp.swapaxes(x, 0, 1)
+    return ppo.Batch(
+        obs=jax.tree.map(swap, window.obs),
+        reset=swap(window.reset),
+        action=swap(window.action),
+        log_prob=swap(window.log_prob),
+        action_mean=swap(window.action_mean),
+        action_log_std=swap(window.action_log_std),
+        value=swap(window.value),
+        advantage=swap(adv),
+        ret=swap(ret),
+        est_start=window.est_start,
+    )
+
+
+@pytest.fixture(scope="module")
+def replay(two_windows):
+    """Loss terms and gradients (w.r.t. the stored start state and the params) of window 2."""
+    cfg, nets, _, state1, _, w2 = two_windows
+    batch = _batch(cfg, nets, state1, w2)
+
+    def loss_of_start(start, params):
+        return ppo.minibatch_loss(
+            params, cfg, nets, state1.normaliser, batch._replace(est_start=start)
+        )
+
+    (_, aux), grads = fast_call(
+        jax.value_and_grad(loss_of_start, argnums=(0, 1), has_aux=True), w2.est_start, state1.params
+    )
+    return batch, aux, grads
+
+
+def test_no_gradient_flows_into_the_previous_window(two_windows, replay):
+    _, nets, _, state1, _, w2 = two_windows
+    batch, _, (g_start, g_params) = replay
+    np.testing.assert_array_equal(g_start, 0.0)
+    assert float(jnp.linalg.norm(g_params["estimator"]["decay_logit"])) > 0.0
+    # Without the stop_gradient the start state would receive gradient (the check is not vacuous).
+    seq_grad = fast_call(
+        jax.grad(
+            lambda s: jnp.sum(
+                nets.estimator.sequence(
+                    state1.params["estimator"], s, ppo.deployable(batch.obs), batch.reset
+                )[1].map
+            )
+        ),
+        w2.est_start,
+    )
+    assert float(jnp.max(jnp.abs(seq_grad))) > 0.0
+
+
+def test_replay_reproduces_rollout_policy_exactly(replay):
+    """At the rollout's own parameters the `sequence` replay gives ratio 1 and KL 0 everywhere."""
+    _, aux, _ = replay
+    np.testing.assert_allclose(aux["ppo/kl"], 0.0, atol=1e-6)
+    np.testing.assert_allclose(aux["ppo/clip_fraction"], 0.0)

@@ -1,0 +1,196 @@
+"""The training loop: end to end, resume exactness, NaN stops, bad input, 2 devices == 1 device."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from lf2wb_jax import checkpoint as ckpt
+from lf2wb_jax import config as C
+from lf2wb_jax.train import CHECKPOINT_DIR, TrainingDiverged, read_metrics, train
+from tests.fixtures_train import fake_train_config
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _final_policy(run_dir):
+    return ckpt.restore_policy(Path(run_dir) / CHECKPOINT_DIR)
+
+
+def test_end_to_end_finite_losses_falling_estimator_loss(fake_trainer, tmp_path):
+    cfg = fake_train_config(tmp_path / "run", **{"run.iterations": 8, "run.checkpoint_every": 4})
+    run_dir = train(cfg, trainer=fake_trainer)
+    rows = read_metrics(run_dir)
+    assert [r["iteration"] for r in rows] == list(range(1, 9))
+    for r in rows:
+        for k, v in r.items():
+            assert np.isfinite(v), (r["iteration"], k, v)
+    est = [r["loss/estimator"] for r in rows]
+    assert np.mean(est[-3:]) < 0.7 * np.mean(est[:2]), est
+    assert rows[-1]["env_steps"] == 8 * cfg.ppo.num_envs * cfg.ppo.window_length
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert C.from_dict(C.TrainConfig, saved["config"]) == cfg
+    assert ckpt.latest_step(run_dir / CHECKPOINT_DIR) == 8
+    assert any((run_dir / "tb").iterdir())
+
+
+def test_resume_continues_exactly(fake_trainer, tmp_path):
+    straight = train(fake_train_config(tmp_path / "a"), trainer=fake_trainer)
+    split = fake_train_config(tmp_path / "b")
+    train(split, trainer=fake_trainer, stop_after=2)  # "killed" after its checkpoint at 2
+    assert ckpt.latest_step(tmp_path / "b" / CHECKPOINT_DIR) == 2
+    train(C.apply_overrides(split, {"run.resume": True}), trainer=fake_trainer)
+    a, b = _final_policy(straight), _final_policy(tmp_path / "b")
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+    rows_a, rows_b = read_metrics(straight), read_metrics(tmp_path / "b")
+    assert [r["iteration"] for r in rows_b] == [1, 2, 3, 4]
+    for ra, rb in zip(rows_a, rows_b, strict=True):
+        assert ra["loss/total"] == rb["loss/total"]
+
+
+def test_nan_stops_with_iteration_and_quantity_and_keeps_last_checkpoint(fake_trainer, tmp_path):
+    cfg = fake_train_config(tmp_path / "nan", **{"run.iterations": 6})
+    real = fake_trainer.compiled.get("update") or fake_trainer.compile_update(
+        fake_trainer.init(jax.random.PRNGKey(0))
+    )
+    calls = {"n": 0}
+
+    def poisoned(state):
+        state, metrics = real(state)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            metrics = dict(metrics, **{"loss/value": metrics["loss/value"] * np.nan})
+        return state, metrics
+
+    trainer = fake_trainer._replace(compiled=dict(fake_trainer.compiled, update=poisoned))
+    with pytest.raises(TrainingDiverged, match=r"iteration 3: loss/value is nan.*step 2"):
+        train(cfg, trainer=trainer)
+    assert ckpt.latest_step(tmp_path / "nan" / CHECKPOINT_DIR) == 2
+
+
+def test_bad_input_fails_before_compute(fake_trainer, tmp_path):
+    with pytest.raises(ValueError, match="backbone"):
+        C.make_config("tiny", backbone="mamba")
+    with pytest.raises(ValueError, match="preset"):
+        C.make_config("huge")
+    with pytest.raises(ValueError, match="learning_rte"):
+        C.make_config("tiny", overrides={"ppo.learning_rte": 1e-3})
+    with pytest.raises(ValueError, match="ppo.gamma"):
+        C.make_config("tiny", overrides={"ppo.gamma": 1.5})
+    with pytest.raises(ValueError, match="map_shape"):
+        C.make_config("tiny", overrides={"estimator.map_shape": (3, 3)})
+    with pytest.raises(SystemExit):
+        C.parse_args(["--preset", "tiny", "--ppo.no-such-field", "1"])
+    # A checkpoint from another config: refused when resuming, before anything is built.
+    cfg = fake_train_config(tmp_path / "run", **{"run.iterations": 2})
+    train(cfg, trainer=fake_trainer)
+    other = C.apply_overrides(
+        cfg, {"run.resume": True, "ppo.entropy_coef": 0.02, "run.iterations": 4}
+    )
+    with pytest.raises(ckpt.ConfigMismatchError, match="ppo.entropy_coef"):
+        train(other, trainer=None)  # trainer=None: it would have to build; the check comes first
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(cfg, trainer=fake_trainer)
+
+
+def test_cli_overrides_by_dotted_name_and_round_trip():
+    cfg, preset = C.parse_args(
+        [
+            "--preset",
+            "tiny",
+            "--backbone",
+            "lstm",
+            "--seed",
+            "3",
+            "--ppo.learning-rate",
+            "3e-4",
+            "--env.command.t-forward",
+            "1.5",
+            "--resume",
+        ]
+    )
+    assert preset == "tiny" and cfg.backbone == "lstm" and cfg.run.seed == 3 and cfg.run.resume
+    assert cfg.ppo.learning_rate == 3e-4 and cfg.env.command.t_forward == 1.5
+    assert C.from_dict(C.TrainConfig, json.loads(json.dumps(C.to_dict(cfg)))) == cfg
+    assert C.default_preset() == ("tiny" if jax.default_backend() == "cpu" else "paper")
+
+
+_TWO_DEVICES = textwrap.dedent(
+    """
+    import sys, jax, numpy as np
+    from lf2wb_jax import ppo
+    from lf2wb_jax.sharding import make_mesh
+    from lf2wb_jax.train import build_trainer
+    from tests.fixtures_train import fake_train_config, make_fake
+    assert len(jax.devices()) == 2
+    cfg = fake_train_config(sys.argv[1])
+    env, est, ac = make_fake(cfg.ppo.num_envs)
+    trainer = build_trainer(cfg, env=env, local_env=env, nets=ppo.Networks(est, ac), mesh=make_mesh(2))
+    state = trainer.init(jax.random.PRNGKey(0))
+    assert len(state.env_state.obs["proprio"].sharding.device_set) == 2
+    update = trainer.compile_update(state)
+    for _ in range(2):
+        state, metrics = update(state)
+    leaves = jax.tree.leaves(jax.device_get((state.params, state.normaliser, metrics)))
+    np.savez(sys.argv[2], *leaves)
+    """
+)
+
+
+def test_two_devices_match_one_device(fake_trainer, tmp_path):
+    """The same 8 envs split over 2 (forced host) devices give the 1-device update."""
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
+    )
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    out_file = tmp_path / "two.npz"
+    out = subprocess.run(
+        [sys.executable, "-c", _TWO_DEVICES, str(tmp_path), str(out_file)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    state = fake_trainer.init(jax.random.PRNGKey(0))
+    update = fake_trainer.compile_update(state)
+    for _ in range(2):
+        state, metrics = update(state)
+    one = jax.tree.leaves(jax.device_get((state.params, state.normaliser, metrics)))
+    two = np.load(out_file)
+    assert len(two.files) == len(one)
+    names = sorted(metrics)  # metrics come last among the leaves, in sorted key order
+    for i, a in enumerate(one):
+        label = names[i - len(one) + len(names)] if i >= len(one) - len(names) else f"leaf {i}"
+        np.testing.assert_allclose(two[f"arr_{i}"], a, rtol=2e-4, atol=2e-6, err_msg=label)
+
+
+@pytest.mark.slow
+def test_real_tiny_trainer_runs_and_loads(tiny_trainer, tmp_path):
+    """The real Lite3 env + DeltaNet estimator: a few iterations, then `load_policy` acts."""
+    from lf2wb_jax.train import load_policy
+
+    cfg = C.apply_overrides(
+        tiny_trainer.cfg, {"run.run_dir": str(tmp_path / "real"), "run.iterations": 3}
+    )
+    run_dir = train(cfg, trainer=tiny_trainer)
+    rows = read_metrics(run_dir)
+    assert all(np.isfinite(v) for r in rows for v in r.values())
+    assert rows[-1]["loss/estimator"] < rows[0]["loss/estimator"]
+    policy = load_policy(run_dir)
+    assert policy.step == 3 and policy.config == cfg
+    state = tiny_trainer.init(jax.random.PRNGKey(1))
+    obs = jax.tree.map(lambda x: x[:2], state.env_state.obs)
+    est_state = policy.estimator.initial_state(2)
+    est_state, action, out = jax.jit(policy.act)(est_state, obs, np.ones(2, bool))
+    assert action.shape == (2, cfg.policy.num_actions) and np.all(np.isfinite(action))
