@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# The GPU figures of docs/benchmarks.md, in the two parts that fit one 10-minute call each.
+#   bash benchmarks/gpu_session.sh 1   # trainer throughput (paper preset), operators, depth
+#   bash benchmarks/gpu_session.sh 2   # env steps/s, estimator training cost, memory benchmark
+# Tables, PNGs and one combined log go to $OUT (default ./gpu_out).
+set -u
+OUT=${OUT:-gpu_out}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+log="$OUT/log_part${1:-1}.txt"
+step() {  # step NAME SECONDS CMD...: run with a time limit, keep going on failure
+  local name=$1 limit=$2
+  shift 2
+  echo "=== $name ($(date +%T), limit ${limit}s)" | tee -a "$log"
+  timeout "$limit" "$@" >>"$log" 2>&1 || echo "=== $name exited $?" | tee -a "$log"
+}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$log"
+python -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" 2>&1 | tail -1 | tee -a "$log"
+case "${1:-1}" in
+1)
+  step train 400 python benchmarks/train_throughput.py --size full --minutes 4 \
+    --run-dir /tmp/run_paper --out "$OUT/train_throughput.md" --plot "$OUT/training_curves.png"
+  step deltanet 120 python benchmarks/bench_deltanet.py --size full --out "$OUT/bench_deltanet.md"
+  step terrain 60 python benchmarks/bench_terrain.py --size full --out "$OUT/bench_terrain.md"
+  ;;
+2)
+  step env 200 python benchmarks/bench_env.py --size full --out "$OUT/bench_env.md"
+  step estimator 120 python benchmarks/bench_estimator.py --size full --part train --out "$OUT/bench_estimator.md"
+  step memory_bench 250 python -m lf2wb_jax.memory_bench --size full --out-dir /tmp/memory_bench \
+    --out "$OUT/memory_bench.md"
+  cp /tmp/memory_bench/*.png "$OUT/" 2>/dev/null
+  step fla 60 python benchmarks/bench_deltanet.py --size full --fla --chunks 64 --out "$OUT/bench_fla.md"
+  ;;
+esac
+tail -n 60 "$log"
