@@ -1,0 +1,684 @@
+"""The Lite3 forward-then-backward locomotion env on MJX (Brax `Env` protocol, single env).
+
+One episode: the robot starts on the pad of its curriculum lane facing +x, is commanded forward
+at a sampled speed for `t_forward` seconds, then backward along the same lane for `t_backward`
+seconds, heading held at the lane direction. Physics 5 ms x 4 substeps with explicit PD control,
+50 Hz actions. See docs/env.md for the observation layout, rewards, termination and randomisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from envs import constants as C
+from envs import randomize, rewards
+from envs.curriculum import CurriculumConfig, init_curriculum
+from envs.depth import CameraConfig, apply_sensor_model, camera_pose, render_depth
+from envs.elevation import MapConfig, sample_elevation_map
+from envs.terrain import (
+    Terrain,
+    TerrainConfig,
+    check_lane_fits,
+    generate_terrain,
+    height_at,
+    hfield_asset,
+    lane_start,
+)
+
+COLLISION_MODES: tuple[str, ...] = ("feet", "feet_shanks", "all")
+# Termination causes recorded in info["termination_cause"] (0 while the episode runs).
+CAUSE_NONE, CAUSE_BODY_CONTACT, CAUSE_ORIENTATION, CAUSE_FALL, CAUSE_TIMEOUT, CAUSE_NONFINITE = (
+    0,
+    1,
+    2,
+    3,
+    4,
+    5,
+)
+CAUSES: tuple[str, ...] = ("none", "body_contact", "orientation", "fall", "timeout", "nonfinite")
+
+
+def _range(cls: str, name: str, lo_hi: tuple[float, float], lo_bound: float = 0.0) -> None:
+    lo, hi = lo_hi
+    if not lo_bound <= lo <= hi:
+        raise ValueError(f"{cls}.{name} must satisfy {lo_bound} <= low <= high, got {lo_hi!r}")
+
+
+@dataclass(frozen=True)
+class CommandConfig:
+    """The forward-then-backward command schedule (m/s, s, rad)."""
+
+    forward_speed: tuple[float, float] = (0.3, 1.0)  # m/s, drawn per episode
+    backward_speed: tuple[float, float] = (0.3, 0.8)  # m/s, drawn per episode
+    t_forward: float = 10.0  # s
+    t_backward: float = 10.0  # s
+    heading_gain: float = 0.5  # yaw-rate command = gain * (held heading - yaw), rad/s per rad
+    max_yaw_rate: float = 1.0  # rad/s, clip of the heading controller
+    init_yaw: float = 0.1  # rad, initial yaw ~ U(-init_yaw, init_yaw); the held heading is 0
+
+    def __post_init__(self) -> None:
+        _range("CommandConfig", "forward_speed", self.forward_speed)
+        _range("CommandConfig", "backward_speed", self.backward_speed)
+        for name in ("t_forward", "t_backward"):
+            if getattr(self, name) < 0.0:
+                raise ValueError(f"CommandConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.t_forward + self.t_backward <= 0.0:
+            raise ValueError("CommandConfig.t_forward + t_backward must be > 0")
+        if self.max_yaw_rate < 0.0 or self.heading_gain < 0.0:
+            raise ValueError(
+                f"CommandConfig.heading_gain / max_yaw_rate must be >= 0, got "
+                f"{self.heading_gain}, {self.max_yaw_rate}"
+            )
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """PD joint control: target = default pose + scale * action; torque clipped to the limits."""
+
+    # Stiffer than DEEP Robotics' Isaac setups (20-30 / 0.7-1): with this model's com 1.5 cm
+    # behind the feet, Kp 30-50 sags nose-up and a 0.3 m drop folds the hind legs (docs/env.md).
+    kp: float = 60.0  # N m / rad
+    kd: float = 2.0  # N m s / rad
+    action_scale: float = 0.25  # rad per unit action
+    hipx_scale: float = 0.5  # extra factor on HipX actions (Isaac Lab: 0.125 rad)
+    action_clip: float = 5.0  # |action| clip before scaling
+    physics_dt: float = 0.005  # s
+    n_substeps: int = 4  # physics steps per control step
+    # Which robot geoms collide with the terrain in the physics (the rest are detected
+    # geometrically for rewards/termination only): "feet", "feet_shanks" or "all".
+    collision: str = "feet_shanks"
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "physics_dt", "action_scale", "hipx_scale", "action_clip"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"ControlConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.kd < 0.0:
+            raise ValueError(f"ControlConfig.kd must be >= 0, got {self.kd}")
+        if self.n_substeps < 1:
+            raise ValueError(f"ControlConfig.n_substeps must be >= 1, got {self.n_substeps}")
+        if self.collision not in COLLISION_MODES:
+            raise ValueError(
+                f"ControlConfig.collision must be one of {COLLISION_MODES}, got {self.collision!r}"
+            )
+
+    @property
+    def dt(self) -> float:
+        """Control step (s)."""
+        return self.physics_dt * self.n_substeps
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """Start state and termination thresholds (rad, m)."""
+
+    max_roll: float = 1.0  # rad
+    max_pitch: float = 1.0  # rad
+    # Fallen into a gap: the base is more than fall_depth below the highest terrain within
+    # +-fall_window along the lane. fall_depth must exceed (highest step - standing height) so a
+    # robot beside a high platform is not "fallen", and stay below (pit depth + standing height).
+    fall_depth: float = 0.55  # m
+    fall_window: float = 0.6  # m, > half the widest gap so both rims are seen from inside a pit
+    body_margin: float = 0.0  # m, a body point closer than this to the surface counts as contact
+    init_height: float = 0.01  # m above the nominal standing height at reset
+    joint_noise: float = 0.05  # rad, initial joint positions ~ default + U(-noise, noise)
+    blank_depth_age: float = 0.5  # s, age reported before an auto-reset episode's first frame
+
+    def __post_init__(self) -> None:
+        for name in ("max_roll", "max_pitch", "fall_depth", "fall_window"):
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"EpisodeConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("body_margin", "init_height", "joint_noise", "blank_depth_age"):
+            if getattr(self, name) < 0.0:
+                raise ValueError(f"EpisodeConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything the Lite3 env is built from (defaults: the paper preset)."""
+
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    command: CommandConfig = field(default_factory=CommandConfig)
+    rewards: rewards.RewardConfig = field(default_factory=rewards.RewardConfig)
+    randomization: randomize.RandomizationConfig = field(
+        default_factory=randomize.RandomizationConfig
+    )
+    control: ControlConfig = field(default_factory=ControlConfig)
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+
+    def __post_init__(self) -> None:
+        check_lane_fits(self.terrain, self.command.t_forward, self.command.forward_speed[1])
+        if self.camera.update_every < 1:
+            raise ValueError(
+                f"CameraConfig.update_every must be >= 1, got {self.camera.update_every}"
+            )
+        climb = self.terrain.max_step - C.NOMINAL_BASE_HEIGHT
+        if self.episode.fall_depth <= max(
+            climb, self.terrain.max_edge_offset - C.NOMINAL_BASE_HEIGHT
+        ):
+            raise ValueError(
+                f"EpisodeConfig.fall_depth={self.episode.fall_depth} must exceed the highest step "
+                f"minus the standing height ({climb:.3f} m), or standing beside a step reads as fallen"
+            )
+
+    @property
+    def episode_steps(self) -> int:
+        """Control steps per episode (forward + backward)."""
+        return int(round((self.command.t_forward + self.command.t_backward) / self.control.dt))
+
+    @property
+    def forward_steps(self) -> int:
+        """Control steps of the forward phase."""
+        return int(round(self.command.t_forward / self.control.dt))
+
+
+def _box_lattice(
+    half: tuple[float, float, float], centre: tuple[float, float, float]
+) -> np.ndarray:
+    """3 x 3 x 3 points [27, 3] on a box (corners, edge and face centres): contact probes."""
+    g = np.stack(np.meshgrid(*[np.array([-1.0, 0.0, 1.0])] * 3, indexing="ij"), -1).reshape(-1, 3)
+    return (g * np.asarray(half) + np.asarray(centre)).astype(np.float32)
+
+
+def build_model(
+    terrain: Terrain, collision: str = "feet_shanks", physics_dt: float = 0.005
+) -> mujoco.MjModel:
+    """The Lite3 MjModel on `terrain`'s heightfield with the chosen geoms colliding with it."""
+    if collision not in COLLISION_MODES:
+        raise ValueError(f"collision must be one of {COLLISION_MODES}, got {collision!r}")
+    spec = mujoco.MjSpec.from_file(str(C.XML_PATH))
+    asset = hfield_asset(terrain)
+    hf = spec.hfield(C.TERRAIN_HFIELD)
+    hf.nrow, hf.ncol, hf.size = asset["nrow"], asset["ncol"], list(asset["size"])
+    hf.userdata = asset["data"]
+    spec.geom(C.TERRAIN_GEOM).pos = list(asset["pos"])
+    colliding = list(C.FOOT_GEOMS)
+    if collision in ("feet_shanks", "all"):
+        colliding += list(C.SHANK_GEOMS)
+    if collision == "all":
+        colliding += list(C.TORSO_GEOMS) + list(C.THIGH_GEOMS)
+    for name in colliding:
+        spec.geom(name).contype = 1
+    spec.option.timestep = physics_dt
+    model = spec.compile()
+    # Written after compiling: MuJoCo would renormalise data given through the spec.
+    adr = model.hfield_adr[0]
+    model.hfield_data[adr : adr + asset["nrow"] * asset["ncol"]] = asset["data"]
+    return model
+
+
+def _quat_to_mat(q: jax.Array) -> jax.Array:
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _roll_pitch_yaw(rot: jax.Array) -> jax.Array:
+    roll = jnp.arctan2(rot[2, 1], rot[2, 2])
+    pitch = jnp.arcsin(jnp.clip(-rot[2, 0], -1.0, 1.0))
+    yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
+    return jnp.stack([roll, pitch, yaw])
+
+
+def _wrap(a: jax.Array) -> jax.Array:
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+class Lite3Env(Env):
+    """Single-env Lite3 forward-then-backward task; jit and vmap it (see envs.wrappers)."""
+
+    def __init__(self, cfg: EnvConfig, terrain: Terrain | None = None) -> None:
+        self.cfg = cfg
+        self.terrain = generate_terrain(cfg.terrain) if terrain is None else terrain
+        self.mj_model = build_model(self.terrain, cfg.control.collision, cfg.control.physics_dt)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        m = self.mj_model
+        self._torso = m.body(C.ROOT_BODY).id
+        self._terrain_geom = m.geom(C.TERRAIN_GEOM).id
+        self._foot_geoms = jnp.array([m.geom(n).id for n in C.FOOT_GEOMS])
+        self._foot_sites = np.array([m.site(n).id for n in C.FOOT_SITES])
+        self._thigh_bodies = np.array([m.body(n).id for n in C.THIGH_BODIES])
+        self._shank_bodies = np.array([m.body(n).id for n in C.SHANK_BODIES])
+        self._q0 = jnp.array(C.DEFAULT_POSE, jnp.float32)
+        self._limits = jnp.array(C.TORQUE_LIMITS, jnp.float32)
+        jnt = np.array([m.joint(n).id for n in C.JOINT_NAMES])
+        self._q_low = jnp.asarray(m.jnt_range[jnt, 0], jnp.float32)
+        self._q_high = jnp.asarray(m.jnt_range[jnt, 1], jnp.float32)
+        ctl = cfg.control
+        self._action_scale = jnp.array(
+            [ctl.action_scale * ctl.hipx_scale, ctl.action_scale, ctl.action_scale] * 4
+        )
+        self._torso_probes = jnp.asarray(np.concatenate([_box_lattice(*b) for b in C.TORSO_BOXES]))
+        self._thigh_probes = jnp.asarray(_box_lattice(*C.THIGH_BOX))
+        # Shank capsule axis points (shank frame), checked with the capsule radius.
+        sid = m.geom(C.SHANK_GEOMS[0]).id
+        self._shank_radius = float(m.geom_size[sid, 0])
+        p, half = m.geom_pos[sid], m.geom_size[sid, 1]
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, m.geom_quat[sid])
+        ax = rot.reshape(3, 3)[:, 2]
+        self._shank_probes = jnp.asarray(
+            np.stack([p + s * half * ax for s in (-1.0, 0.0, 1.0)]), jnp.float32
+        )
+
+    # ---------------------------------------------------------------- Brax Env protocol
+    @property
+    def dt(self) -> float:
+        """Control step (s)."""
+        return self.cfg.control.dt
+
+    @property
+    def action_size(self) -> int:
+        """Joint targets per step (12)."""
+        return C.NUM_JOINTS
+
+    @property
+    def observation_size(self) -> dict[str, Any]:
+        """Shapes of the observation dict's leaves."""
+        probe = jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs
+        return jax.tree.map(lambda x: x.shape, probe)
+
+    @property
+    def backend(self) -> str:
+        """Physics backend name."""
+        return "mjx"
+
+    def reset(self, rng: jax.Array) -> State:
+        """A fresh episode on a lane drawn from the curriculum's initial distribution."""
+        k_lane, k_type, k_ep = jax.random.split(rng, 3)
+        level = init_curriculum(k_lane, 1, self.cfg.curriculum, self.cfg.terrain).level[0]
+        # init_curriculum spreads types over a batch by index; a lone env draws its type.
+        terrain_type = jax.random.randint(k_type, (), 0, self.cfg.terrain.num_types, jnp.int32)
+        return self.reset_on_lane(k_ep, level, terrain_type, jnp.int32(0), render=True)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One 50 Hz control step: physics, sensing (depth on its 10 Hz clock), reward, flags."""
+        state = self.physics_step(state, action)
+        tick = state.info["clock"] % self.cfg.camera.update_every == 0
+        return jax.lax.cond(tick, self.depth_refresh, self.depth_age_step, state)
+
+    # ---------------------------------------------------------------- pieces (used by wrappers)
+    def reset_on_lane(
+        self,
+        rng: jax.Array,
+        level: jax.Array,
+        terrain_type: jax.Array,
+        clock: jax.Array,
+        render: bool = True,
+    ) -> State:
+        """A fresh episode on lane (level, terrain_type); `clock` is the shared depth clock.
+
+        With render=False (the auto-reset path, where a render per step for every env would cost
+        more than the physics) the depth frame is blank (zeros) with age blank_depth_age until the
+        next 10 Hz tick renders one.
+        """
+        cfg = self.cfg
+        keys = jax.random.split(rng, 6)
+        start = lane_start(cfg.terrain, level, terrain_type)
+        yaw = jax.random.uniform(
+            keys[0], (), minval=-cfg.command.init_yaw, maxval=cfg.command.init_yaw
+        )
+        quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+        base = start + jnp.array([0.0, 0.0, C.NOMINAL_BASE_HEIGHT + cfg.episode.init_height])
+        noise = cfg.episode.joint_noise
+        q = self._q0 + jax.random.uniform(keys[1], (12,), minval=-noise, maxval=noise)
+        q = jnp.clip(q, self._q_low, self._q_high)
+        qpos = jnp.concatenate([base, quat, q])
+        params = randomize.sample_params(keys[2], cfg.randomization, cfg.control.n_substeps)
+        model = self._model(params)
+        data = mjx.make_data(model).replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv))
+        data = mjx.kinematics(model, data)
+        speeds = jnp.stack(
+            [
+                jax.random.uniform(
+                    keys[3],
+                    (),
+                    minval=cfg.command.forward_speed[0],
+                    maxval=cfg.command.forward_speed[1],
+                ),
+                jax.random.uniform(
+                    keys[4],
+                    (),
+                    minval=cfg.command.backward_speed[0],
+                    maxval=cfg.command.backward_speed[1],
+                ),
+            ]
+        )
+        zero4 = jnp.zeros(4)
+        feet = data.site_xpos[self._foot_sites]
+        foot_contact = feet[:, 2] - C.FOOT_RADIUS - height_at(self.terrain, feet[:, :2]) < 0.01
+        info = {
+            "rng": keys[5],
+            "step": jnp.int32(0),
+            "clock": jnp.asarray(clock, jnp.int32),
+            "phase": jnp.int32(0),
+            "speeds": speeds,
+            "command": jnp.zeros(3),
+            "heading": jnp.float32(0.0),
+            "params": params,
+            "last_action": jnp.zeros(12),
+            "last_targets": self._q0,
+            "last_dq": jnp.zeros(12),
+            "feet_air_time": zero4,
+            "last_contact": foot_contact,
+            "foot_contact": foot_contact,
+            "depth": jnp.zeros((cfg.camera.height, cfg.camera.width)),
+            "depth_age": jnp.float32(cfg.episode.blank_depth_age),
+            "curriculum": {
+                "level": jnp.asarray(level, jnp.int32),
+                "terrain_type": jnp.asarray(terrain_type, jnp.int32),
+            },
+            "start": start,
+            "x_switch": start[0],
+            "forward_progress": jnp.float32(0.0),
+            "backward_progress": jnp.float32(0.0),
+            "backward_collisions": jnp.int32(0),
+            "termination_cause": jnp.int32(CAUSE_NONE),
+            "truncation": jnp.float32(0.0),
+        }
+        info["command"] = self._command(info, yaw)
+        obs = self._observe(data, info)
+        info["final_obs"] = _without_depth(obs)
+        metrics = self._zero_metrics()
+        state = State(data, obs, jnp.float32(0.0), jnp.float32(0.0), metrics, info)
+        if render:
+            state = self.depth_refresh(state)
+        return state
+
+    def physics_step(self, state: State, action: jax.Array) -> State:
+        """Everything of `step` except the depth frame (which keeps its old value)."""
+        if action.shape != (C.NUM_JOINTS,):
+            raise ValueError(
+                f"action must have shape ({C.NUM_JOINTS},) for one env, got {tuple(action.shape)}"
+                " (batch with envs.wrappers.VmapWrapper)"
+            )
+        cfg, info = self.cfg, dict(state.info)
+        rng, k_push = jax.random.split(info["rng"])
+        params: randomize.DomainParams = info["params"]
+        model = self._model(params)
+        action = jnp.clip(action, -cfg.control.action_clip, cfg.control.action_clip)
+        targets = self._q0 + self._action_scale * action
+        data, torque_rms = self._pd_substeps(
+            model, state.pipeline_state, targets, info["last_targets"], params
+        )
+
+        step = info["step"] + 1
+        # Random pushes (legged_gym): set after the physics, felt from the next step on.
+        every = (
+            int(round(cfg.randomization.push_interval_s / self.dt))
+            if cfg.randomization.push_interval_s > 0
+            else 0
+        )
+        if every > 0 and cfg.randomization.enabled:
+            push = randomize.push_velocity(k_push, cfg.randomization) * (step % every == 0)
+            data = data.replace(qvel=data.qvel.at[:2].add(push))
+
+        rot = _quat_to_mat(data.qpos[3:7])
+        rpy = _roll_pitch_yaw(rot)
+        base = data.qpos[:3]
+        q, dq = data.qpos[7:], data.qvel[6:]
+        lin_vel = rot.T @ data.qvel[:3]  # free joint: world linear velocity, body angular velocity
+        ang_vel = data.qvel[3:6]
+        gravity = rot.T @ jnp.array([0.0, 0.0, -1.0])
+
+        foot_contact, stumble = self._foot_contacts(data)
+        first_contact = foot_contact & ~info["last_contact"]
+        air = info["feet_air_time"] + self.dt
+        torso_hit, thigh_hit, shank_hit = self._body_contacts(data)
+        body_collisions = torso_hit.astype(jnp.float32) + thigh_hit.sum() + shank_hit.sum()
+
+        # Termination (not time-out): body contact, attitude, a fall into a gap, NaNs.
+        fallen = base[2] < self._rim_height(base) - cfg.episode.fall_depth
+        tilted = (jnp.abs(rpy[0]) > cfg.episode.max_roll) | (
+            jnp.abs(rpy[1]) > cfg.episode.max_pitch
+        )
+        body = torso_hit | jnp.any(thigh_hit)
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        terminated = body | tilted | fallen | ~finite
+        timeout = step >= cfg.episode_steps
+        cause = jnp.select(
+            [~finite, body, tilted, fallen, timeout],
+            [CAUSE_NONFINITE, CAUSE_BODY_CONTACT, CAUSE_ORIENTATION, CAUSE_FALL, CAUSE_TIMEOUT],
+            CAUSE_NONE,
+        ).astype(jnp.int32)
+        done = terminated | timeout
+        truncated = timeout & ~terminated
+
+        feet = data.site_xpos[self._foot_sites]
+        base_height = base[2] - jnp.mean(feet[:, 2]) + C.FOOT_RADIUS
+        reward_in = rewards.RewardInputs(
+            command=info["command"],
+            base_lin_vel=lin_vel,
+            base_ang_vel=ang_vel,
+            gravity=gravity,
+            base_height=base_height,
+            body_collisions=body_collisions,
+            foot_stumble=stumble,
+            first_contact=first_contact,
+            feet_air_time=air,
+            action=action,
+            last_action=info["last_action"],
+            torques=torque_rms,
+            dq=dq,
+            last_dq=info["last_dq"],
+            q=q,
+            q_low=self._q_low,
+            q_high=self._q_high,
+            terminated=terminated,
+            dt=self.dt,
+        )
+        reward, terms = rewards.compute_reward(reward_in, cfg.rewards)
+
+        # Episode bookkeeping for the curriculum and the evaluation protocols.
+        phase = (step >= cfg.forward_steps).astype(jnp.int32)
+        x = base[0]
+        switching = (phase == 1) & (info["phase"] == 0)
+        x_switch = jnp.where(switching, x, info["x_switch"])
+        fwd = jnp.where(
+            phase == 0,
+            jnp.maximum(info["forward_progress"], x - info["start"][0]),
+            info["forward_progress"],
+        )
+        bwd = jnp.where(
+            phase == 1,
+            jnp.maximum(info["backward_progress"], x_switch - x),
+            info["backward_progress"],
+        )
+        bwd_coll = info["backward_collisions"] + ((phase == 1) & (body_collisions > 0)).astype(
+            jnp.int32
+        )
+
+        info.update(
+            rng=rng,
+            step=step,
+            clock=info["clock"] + 1,
+            phase=phase,
+            last_action=action,
+            last_targets=targets,
+            last_dq=dq,
+            feet_air_time=air * ~foot_contact,
+            last_contact=foot_contact,
+            foot_contact=foot_contact,
+            x_switch=x_switch,
+            forward_progress=fwd,
+            backward_progress=bwd,
+            backward_collisions=bwd_coll,
+            termination_cause=cause,
+            truncation=truncated.astype(jnp.float32),
+        )
+        info["command"] = self._command(info, rpy[2])
+        obs = self._observe(data, info)
+        info["final_obs"] = _without_depth(obs)
+        metrics = {f"reward/{k}": v for k, v in terms.items()}
+        metrics.update(
+            forward_progress=fwd,
+            backward_progress=bwd,
+            backward_collisions=bwd_coll.astype(jnp.float32),
+            termination_cause=cause.astype(jnp.float32),
+            body_collisions=body_collisions,
+        )
+        return state.replace(
+            pipeline_state=data,
+            obs=obs,
+            reward=reward,
+            done=done.astype(jnp.float32),
+            metrics=metrics,
+            info=info,
+        )
+
+    def depth_refresh(self, state: State) -> State:
+        """Render a new depth frame from the current pose (unless the frame is late: latency_prob)."""
+        cam = self.cfg.camera
+        info = dict(state.info)
+        rng, k_noise, k_late = jax.random.split(info["rng"], 3)
+        data = state.pipeline_state
+        cam_pos, cam_rot = camera_pose(data.qpos[:3], _quat_to_mat(data.qpos[3:7]), cam)
+        frame = apply_sensor_model(render_depth(self.terrain, cam_pos, cam_rot, cam), k_noise, cam)
+        late = jax.random.uniform(k_late) < cam.latency_prob
+        info["depth"] = jnp.where(late, info["depth"], frame)
+        info["depth_age"] = jnp.where(late, info["depth_age"] + self.dt, 0.0).astype(jnp.float32)
+        info["rng"] = rng
+        obs = dict(state.obs, depth=info["depth"], depth_age=info["depth_age"])
+        return state.replace(obs=obs, info=info)
+
+    def depth_age_step(self, state: State) -> State:
+        """No new frame this step: the old one ages by one control step."""
+        info = dict(state.info)
+        info["depth_age"] = (info["depth_age"] + self.dt).astype(jnp.float32)
+        obs = dict(state.obs, depth_age=info["depth_age"])
+        return state.replace(obs=obs, info=info)
+
+    # ---------------------------------------------------------------- helpers
+    def _model(self, params: randomize.DomainParams) -> mjx.Model:
+        return randomize.apply_to_model(self.mjx_model, params, self._torso, self._terrain_geom)
+
+    def _pd_substeps(
+        self,
+        model: mjx.Model,
+        data: mjx.Data,
+        targets: jax.Array,
+        last_targets: jax.Array,
+        p: randomize.DomainParams,
+    ) -> tuple[mjx.Data, jax.Array]:
+        """n_substeps physics steps under PD torques; returns data and the rms torque [12]."""
+        ctl = self.cfg.control
+        kp, kd = ctl.kp * p.kp_scale, ctl.kd * p.kd_scale
+
+        def substep(
+            carry: tuple[mjx.Data, jax.Array], i: jax.Array
+        ) -> tuple[tuple[mjx.Data, jax.Array], None]:
+            d, sq = carry
+            # The action delay: the previous targets hold for the first delay_substeps substeps.
+            tgt = jnp.where(i < p.delay_substeps, last_targets, targets)
+            tau = p.motor_strength * (kp * (tgt - d.qpos[7:]) - kd * d.qvel[6:])
+            tau = jnp.clip(tau, -self._limits, self._limits)
+            d = mjx.step(model, d.replace(ctrl=tau))
+            return (d, sq + jnp.square(tau)), None
+
+        (data, sq), _ = jax.lax.scan(substep, (data, jnp.zeros(12)), jnp.arange(ctl.n_substeps))
+        return data, jnp.sqrt(sq / ctl.n_substeps)
+
+    def _command(self, info: dict[str, Any], yaw: jax.Array) -> jax.Array:
+        """(vx, vy, yaw rate): +forward speed in phase 0, -backward speed in phase 1; heading hold."""
+        c = self.cfg.command
+        vx = jnp.where(info["phase"] == 0, info["speeds"][0], -info["speeds"][1])
+        wz = jnp.clip(
+            c.heading_gain * _wrap(info["heading"] - yaw), -c.max_yaw_rate, c.max_yaw_rate
+        )
+        return jnp.stack([vx, jnp.float32(0.0), wz]).astype(jnp.float32)
+
+    def _foot_contacts(self, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
+        """Foot touching the terrain [4] and foot pressing a near-vertical face [4] (stumble)."""
+        con = data._impl.contact
+        active = con.dist < 1e-3
+        is_foot = (con.geom[:, 1][None, :] == self._foot_geoms[:, None]) | (
+            con.geom[:, 0][None, :] == self._foot_geoms[:, None]
+        )
+        touching = is_foot & active[None, :]
+        steep = jnp.abs(con.frame[:, 0, 2]) < 0.5  # contact normal within 60 deg of horizontal
+        return jnp.any(touching, axis=1), jnp.any(touching & steep[None, :], axis=1)
+
+    def _body_contacts(self, data: mjx.Data) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """Torso [], thigh [4] and shank [4] touching the terrain, from probe points on their geoms."""
+        margin = self.cfg.episode.body_margin
+
+        def below(body: np.ndarray | int, probes: jax.Array, radius: float) -> jax.Array:
+            pts = data.xpos[body][..., None, :] + jnp.einsum(
+                "...ij,pj->...pi", data.xmat[body], probes
+            )
+            gap = pts[..., 2] - radius - height_at(self.terrain, pts[..., :2])
+            return jnp.any(gap < margin, axis=-1)
+
+        torso = below(self._torso, self._torso_probes, 0.0)
+        thigh = below(self._thigh_bodies, self._thigh_probes, 0.0)
+        shank = below(self._shank_bodies, self._shank_probes, self._shank_radius)
+        return torso, thigh, shank
+
+    def _rim_height(self, base: jax.Array) -> jax.Array:
+        """Highest terrain within +-fall_window of the base along the lane (x)."""
+        w = self.cfg.episode.fall_window
+        offs = jnp.linspace(-w, w, 5)
+        pts = jnp.stack([base[0] + offs, jnp.full_like(offs, base[1])], axis=-1)
+        return jnp.max(height_at(self.terrain, pts))
+
+    def _observe(self, data: mjx.Data, info: dict[str, Any]) -> dict[str, Any]:
+        rot = _quat_to_mat(data.qpos[3:7])
+        gravity = rot.T @ jnp.array([0.0, 0.0, -1.0])
+        proprio = jnp.concatenate(
+            [
+                gravity,
+                data.qvel[3:6],
+                data.qpos[7:] - self._q0,
+                data.qvel[6:],
+                info["last_action"],
+                info["command"],
+            ]
+        ).astype(jnp.float32)
+        yaw = _roll_pitch_yaw(rot)[2]
+        privileged = {
+            "map": sample_elevation_map(self.terrain, data.qpos[:3], yaw, self.cfg.map),
+            "base_vel": (rot.T @ data.qvel[:3]).astype(jnp.float32),
+            "foot_contact": info["foot_contact"].astype(jnp.float32),
+            "params": randomize.params_vector(info["params"], self.cfg.control.n_substeps),
+        }
+        return {
+            "proprio": proprio,
+            "depth": info["depth"],
+            "depth_age": info["depth_age"],
+            "privileged": privileged,
+        }
+
+    def _zero_metrics(self) -> dict[str, jax.Array]:
+        m = {f"reward/{k}": jnp.float32(0.0) for k in rewards.TERMS}
+        for k in (
+            "forward_progress",
+            "backward_progress",
+            "backward_collisions",
+            "termination_cause",
+            "body_collisions",
+        ):
+            m[k] = jnp.float32(0.0)
+        return m
+
+
+def _without_depth(obs: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in obs.items() if k != "depth"}
+
+
+# gravity(3) ang_vel(3) q-q0(12) dq(12) last_action(12) command(3)
+PROPRIO_SIZE: int = 3 + 3 + 12 + 12 + 12 + 3

@@ -1,0 +1,145 @@
+"""Reward terms of the Lite3 env (legged_gym / PIE conventions): each a pure function, each scaled."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from envs.constants import STANDING_BASE_HEIGHT
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Scales of the reward terms (0 switches a term off) and their shape parameters.
+
+    As in legged_gym, the step reward is sum_i scale_i * term_i * dt, so the scales are per second
+    and do not change meaning with the control rate.
+    """
+
+    tracking_lin_vel: float = 1.5
+    tracking_ang_vel: float = 0.5
+    lin_vel_z: float = -1.0
+    ang_vel_xy: float = -0.05
+    orientation: float = -1.0
+    base_height: float = -1.0
+    collision: float = -10.0
+    feet_stumble: float = -1.0
+    feet_air_time: float = 1.0
+    action_rate: float = -0.1
+    torques: float = -1e-5
+    dof_acc: float = -2.5e-7
+    dof_pos_limits: float = -10.0
+    termination: float = -10.0
+    # Shape parameters.
+    tracking_sigma: float = 0.25  # (m/s)^2 and (rad/s)^2
+    base_height_target: float = STANDING_BASE_HEIGHT  # m above the terrain under the base
+    soft_dof_pos_limit: float = 0.9  # fraction of the joint range that is free of penalty
+    air_time_target: float = 0.25  # s, swing time that earns no air-time reward
+    only_positive_rewards: bool = False  # legged_gym's clip of the step total at 0
+
+    def __post_init__(self) -> None:
+        if self.tracking_sigma <= 0.0:
+            raise ValueError(f"RewardConfig.tracking_sigma must be > 0, got {self.tracking_sigma}")
+        if not 0.0 < self.soft_dof_pos_limit <= 1.0:
+            raise ValueError(
+                f"RewardConfig.soft_dof_pos_limit must be in (0, 1], got {self.soft_dof_pos_limit}"
+            )
+        if self.base_height_target <= 0.0:
+            raise ValueError(
+                f"RewardConfig.base_height_target must be > 0, got {self.base_height_target}"
+            )
+
+
+TERMS: tuple[str, ...] = tuple(
+    f.name
+    for f in dataclasses.fields(RewardConfig)
+    if f.name
+    not in (
+        "tracking_sigma",
+        "base_height_target",
+        "soft_dof_pos_limit",
+        "air_time_target",
+        "only_positive_rewards",
+    )
+)
+
+
+class RewardInputs(NamedTuple):
+    """What the reward terms read, for one env at one control step (body-frame velocities)."""
+
+    command: jax.Array  # [3] vx, vy (m/s), yaw rate (rad/s)
+    base_lin_vel: jax.Array  # [3] m/s, body frame
+    base_ang_vel: jax.Array  # [3] rad/s, body frame
+    gravity: jax.Array  # [3] projected gravity, body frame (unit)
+    base_height: jax.Array  # [] m above the terrain under the base
+    body_collisions: jax.Array  # [] number of torso/thigh/shank parts touching the terrain
+    foot_stumble: jax.Array  # [4] bool, foot pushing a vertical face
+    first_contact: jax.Array  # [4] bool, foot touched down at this step
+    feet_air_time: jax.Array  # [4] s of swing ending at this step
+    action: jax.Array  # [12]
+    last_action: jax.Array  # [12]
+    torques: jax.Array  # [12] N m, mean square over the substeps is used via torques**2
+    dq: jax.Array  # [12] rad/s
+    last_dq: jax.Array  # [12] rad/s
+    q: jax.Array  # [12] rad
+    q_low: jax.Array  # [12] rad (soft limits applied inside)
+    q_high: jax.Array  # [12] rad
+    terminated: jax.Array  # [] bool (not set on time-outs)
+    dt: float  # s, control step
+
+
+def _tracking_lin_vel(x: RewardInputs, cfg: RewardConfig) -> jax.Array:
+    err = jnp.sum(jnp.square(x.command[:2] - x.base_lin_vel[:2]))
+    return jnp.exp(-err / cfg.tracking_sigma)
+
+
+def _tracking_ang_vel(x: RewardInputs, cfg: RewardConfig) -> jax.Array:
+    return jnp.exp(-jnp.square(x.command[2] - x.base_ang_vel[2]) / cfg.tracking_sigma)
+
+
+def _dof_pos_limits(x: RewardInputs, cfg: RewardConfig) -> jax.Array:
+    mid, half = 0.5 * (x.q_high + x.q_low), 0.5 * (x.q_high - x.q_low)
+    lo, hi = mid - cfg.soft_dof_pos_limit * half, mid + cfg.soft_dof_pos_limit * half
+    return jnp.sum(jnp.clip(lo - x.q, 0.0) + jnp.clip(x.q - hi, 0.0))
+
+
+def _feet_air_time(x: RewardInputs, cfg: RewardConfig) -> jax.Array:
+    # Reward long swings only when asked to move (legged_gym's rule): a standing robot earns none.
+    moving = jnp.linalg.norm(x.command[:2]) > 0.1
+    air = jnp.sum((x.feet_air_time - cfg.air_time_target) * x.first_contact)
+    return air * moving
+
+
+def term_values(x: RewardInputs, cfg: RewardConfig) -> dict[str, jax.Array]:
+    """Unscaled value of every term in TERMS (each a float32 scalar)."""
+    values = {
+        "tracking_lin_vel": _tracking_lin_vel(x, cfg),
+        "tracking_ang_vel": _tracking_ang_vel(x, cfg),
+        "lin_vel_z": jnp.square(x.base_lin_vel[2]),
+        "ang_vel_xy": jnp.sum(jnp.square(x.base_ang_vel[:2])),
+        "orientation": jnp.sum(jnp.square(x.gravity[:2])),
+        "base_height": jnp.square(x.base_height - cfg.base_height_target),
+        "collision": x.body_collisions,
+        "feet_stumble": jnp.any(x.foot_stumble),
+        "feet_air_time": _feet_air_time(x, cfg),
+        "action_rate": jnp.sum(jnp.square(x.action - x.last_action)),
+        "torques": jnp.sum(jnp.square(x.torques)),
+        "dof_acc": jnp.sum(jnp.square((x.dq - x.last_dq) / x.dt)),
+        "dof_pos_limits": _dof_pos_limits(x, cfg),
+        "termination": x.terminated,
+    }
+    return {k: jnp.asarray(v, jnp.float32) for k, v in values.items()}
+
+
+def compute_reward(x: RewardInputs, cfg: RewardConfig) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The step reward [] and each term's scaled contribution (`scale * value * dt`) by name."""
+    values = term_values(x, cfg)
+    scaled = {k: getattr(cfg, k) * v * x.dt for k, v in values.items()}
+    total = sum(scaled.values())
+    if cfg.only_positive_rewards:
+        total = jnp.maximum(total, 0.0)
+    return jnp.asarray(total, jnp.float32), scaled

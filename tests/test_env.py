@@ -1,0 +1,487 @@
+"""The Lite3 MJX env: physics sanity, commands, flags, randomisation, observation split, errors.
+
+Every physics test runs on the one compiled training stack of tests/fixtures_env.py (TINY_BATCH
+envs, auto-reset included): MJX compiles slowly on CPU, so states are crafted rather than new
+functions traced.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from envs import constants as C
+from envs import lite3, randomize, rewards
+from envs.depth import camera_pose, render_depth
+
+pytestmark = pytest.mark.slow
+
+
+# ------------------------------------------------------------------------------------ helpers
+def _nominal(state, batch):
+    """`state` with unrandomised physics in every env (no added mass, gains x1, no delay)."""
+    nom = jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (batch,) + x.shape), randomize.nominal_params()
+    )
+    return state.replace(info=dict(state.info, params=nom))
+
+
+def _set_qpos(state, qpos):
+    """`state` with base/joint positions replaced (qvel zeroed); the next step recomputes physics."""
+    data = state.pipeline_state
+    data = data.replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.zeros_like(data.qvel))
+    return state.replace(pipeline_state=data)
+
+
+def _run(fns, state, n, action_fn=None):
+    """n steps; returns the final state and the per-step base positions [n, B, 3] and dones [n, B]."""
+    pos, done = [], []
+    for i in range(n):
+        a = jnp.zeros((fns.batch, 12)) if action_fn is None else action_fn(i, state)
+        state = fns.step(state, a)
+        pos.append(np.asarray(state.pipeline_state.qpos[:, :3]))
+        done.append(np.asarray(state.done))
+    return state, np.stack(pos), np.stack(done)
+
+
+def _quat_rotate_inv(q, v):
+    """NumPy: rotate world vector v into the frame of unit quaternion q (w, x, y, z)."""
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, np.asarray(q, np.float64))
+    return m.reshape(3, 3).T @ v
+
+
+@pytest.fixture(scope="module")
+def fresh(tiny_env_batch):
+    """A reset batch with nominal physics (the common starting point)."""
+    s = tiny_env_batch.reset(jax.random.PRNGKey(0))
+    return _nominal(s, tiny_env_batch.batch)
+
+
+# ------------------------------------------------------------------------------------ MJCF
+def test_mjcf_matches_spec():
+    m = mujoco.MjModel.from_xml_path(str(C.XML_PATH))
+    assert m.nu == 12 and m.nv == 18
+    np.testing.assert_allclose(m.body_mass.sum(), 11.9376, atol=1e-3)  # spec: about 11.94 kg
+    np.testing.assert_allclose(m.actuator_ctrlrange[:, 1], C.TORQUE_LIMITS)
+    for name in C.JOINT_NAMES:
+        lo, hi = m.jnt_range[m.joint(name).id]
+        expect = {"HipX": (-0.523, 0.523), "HipY": (-2.67, 0.314), "Knee": (0.524, 2.792)}
+        assert (lo, hi) == pytest.approx(expect[name.split("_")[1]])
+    # No robot geom can collide with another robot geom (contype 0 or conaffinity 0 on each).
+    robot = [g for g in range(m.ngeom) if m.geom_bodyid[g] != 0]
+    for g1 in robot:
+        for g2 in robot:
+            assert not (m.geom_contype[g1] & m.geom_conaffinity[g2])
+    # No cylinders (MJX does not collide them with heightfields).
+    assert mujoco.mjtGeom.mjGEOM_CYLINDER not in set(m.geom_type)
+    # The geometric contact probes use the MJCF's own box sizes.
+    for (half, centre), name in zip(C.TORSO_BOXES, C.TORSO_GEOMS, strict=True):
+        np.testing.assert_allclose(m.geom_size[m.geom(name).id], half)
+        np.testing.assert_allclose(m.geom_pos[m.geom(name).id], centre)
+    np.testing.assert_allclose(m.geom_size[m.geom(C.THIGH_GEOMS[0]).id], C.THIGH_BOX[0])
+    # NOMINAL_BASE_HEIGHT is the kinematic height of the default pose with feet on the ground.
+    d = mujoco.MjData(m)
+    d.qpos[:3], d.qpos[3:7], d.qpos[7:] = (0, 0, 1.0), (1, 0, 0, 0), C.DEFAULT_POSE
+    mujoco.mj_kinematics(m, d)
+    foot_z = d.site_xpos[[m.site(s).id for s in C.FOOT_SITES], 2]
+    np.testing.assert_allclose(1.0 - foot_z + C.FOOT_RADIUS, C.NOMINAL_BASE_HEIGHT, atol=5e-4)
+
+
+def test_collision_modes_switch_terrain_contacts(tiny_env):
+    for mode, expect in [("feet", 4), ("feet_shanks", 8), ("all", 8 + 2 + 4)]:
+        m = lite3.build_model(tiny_env.terrain, mode)
+        terrain = m.geom(C.TERRAIN_GEOM).id
+        pairs = [
+            g
+            for g in range(m.ngeom)
+            if g != terrain and m.geom_contype[g] & m.geom_conaffinity[terrain]
+        ]
+        assert len(pairs) == expect, mode
+
+
+def test_hfield_matches_terrain(tiny_env):
+    """The compiled hfield surface is the terrain's (CPU MuJoCo ray vs height_at)."""
+    from envs.terrain import height_at
+
+    m = tiny_env.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(0)
+    x0, x1, y0, y1 = tiny_env.terrain.extent
+    xy = np.stack([rng.uniform(x0 + 0.1, x1 - 0.1, 64), rng.uniform(y0 + 0.1, y1 - 0.1, 64)], -1)
+    ref = np.asarray(height_at(tiny_env.terrain, jnp.asarray(xy)))
+    geom = np.zeros(1, np.int32)
+    for (x, y), h in zip(xy, ref, strict=True):
+        dist = mujoco.mj_ray(m, d, np.array([x, y, 5.0]), np.array([0, 0, -1.0]), None, 1, -1, geom)
+        assert geom[0] == m.geom(C.TERRAIN_GEOM).id
+        assert 5.0 - dist == pytest.approx(h, abs=1e-4)
+
+
+# ------------------------------------------------------------------------------------ smoke
+def test_smoke_shapes_no_nan(tiny_env_batch, fresh):
+    env, b = tiny_env_batch.env, tiny_env_batch.batch
+    s = tiny_env_batch.reset(jax.random.PRNGKey(1))
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        s = tiny_env_batch.step(s, jnp.asarray(rng.uniform(-0.3, 0.3, (b, 12)), jnp.float32))
+    cam, hm = env.cfg.camera, (25, 11)
+    shapes = jax.tree.map(lambda x: x.shape, s.obs)
+    assert shapes == {
+        "proprio": (b, lite3.PROPRIO_SIZE),
+        "depth": (b, cam.height, cam.width),
+        "depth_age": (b,),
+        "privileged": {
+            "map": (b, *hm),
+            "base_vel": (b, 3),
+            "foot_contact": (b, 4),
+            "params": (b, randomize.NUM_PARAMS),
+        },
+    }
+    assert env.action_size == 12 and env.dt == pytest.approx(0.02)
+    assert env.observation_size["proprio"] == (lite3.PROPRIO_SIZE,)
+    for leaf in jax.tree.leaves((s.obs, s.reward, s.metrics, s.info["final_obs"])):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    assert s.reward.shape == (b,) and s.done.shape == (b,)
+    assert {f"reward/{t}" for t in rewards.TERMS} <= set(s.metrics)
+
+
+def test_proprio_is_exactly_the_deployable_layout(tiny_env_batch, fresh):
+    """proprio = gravity, ang vel, q - q0, dq, last action, command: rebuilt here in NumPy."""
+    env = tiny_env_batch.env
+    a = jnp.asarray(
+        np.random.default_rng(1).uniform(-0.5, 0.5, (tiny_env_batch.batch, 12)), jnp.float32
+    )
+    s = tiny_env_batch.step(fresh, a)
+    for i in range(tiny_env_batch.batch):
+        qpos, qvel = np.asarray(s.pipeline_state.qpos[i]), np.asarray(s.pipeline_state.qvel[i])
+        ref = np.concatenate(
+            [
+                _quat_rotate_inv(qpos[3:7], np.array([0, 0, -1.0])),
+                qvel[3:6],
+                qpos[7:] - np.asarray(C.DEFAULT_POSE),
+                qvel[6:],
+                np.asarray(a[i]),
+                np.asarray(s.info["command"][i]),
+            ]
+        )
+        np.testing.assert_allclose(np.asarray(s.obs["proprio"][i]), ref, atol=2e-5)
+        # The privileged base velocity is the body-frame linear velocity, absent from proprio.
+        np.testing.assert_allclose(
+            np.asarray(s.obs["privileged"]["base_vel"][i]),
+            _quat_rotate_inv(qpos[3:7], qvel[:3]),
+            atol=2e-5,
+        )
+    assert set(s.obs) == {"proprio", "depth", "depth_age", "privileged"}
+    assert set(s.obs["privileged"]) == {"map", "base_vel", "foot_contact", "params"}
+    assert set(s.info["final_obs"]) == {"proprio", "depth_age", "privileged"}
+    del env
+
+
+def test_depth_at_10hz_from_the_camera_pose(tiny_env_batch, fresh):
+    env = tiny_env_batch.env
+    s, ages, frames = fresh, [], []
+    for _ in range(10):
+        s = tiny_env_batch.step(s, jnp.zeros((tiny_env_batch.batch, 12)))
+        ages.append(np.asarray(s.obs["depth_age"][0]))
+        frames.append(np.asarray(s.obs["depth"][0]))
+    ages = np.array(ages)
+    clock = np.asarray(s.info["clock"][0]) - 10 + 1 + np.arange(10)
+    tick = clock % env.cfg.camera.update_every == 0
+    np.testing.assert_allclose(ages[tick], 0.0)
+    np.testing.assert_allclose(np.diff(ages)[~tick[1:]], env.dt, atol=1e-6)
+    for i in range(1, 10):
+        if not tick[i]:
+            np.testing.assert_array_equal(frames[i], frames[i - 1])
+    # The latest frame (step 10 is a tick) is the render from that step's pose (tiny camera: no
+    # noise, no latency).
+    assert tick[-1]
+    data = s.pipeline_state
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, np.asarray(data.qpos[0, 3:7], np.float64))
+    pos, cam_rot = camera_pose(
+        data.qpos[0, :3], jnp.asarray(rot.reshape(3, 3), jnp.float32), env.cfg.camera
+    )
+    ref = render_depth(env.terrain, pos, cam_rot, env.cfg.camera)
+    np.testing.assert_allclose(frames[-1], np.asarray(ref), atol=1e-4)
+
+
+# ------------------------------------------------------------------------------------ physics
+def test_stands_for_two_seconds(tiny_env_batch, fresh):
+    s, pos, done = _run(tiny_env_batch, fresh, 100)
+    assert not done.any()
+    height = pos[50:, :, 2] - np.asarray(fresh.info["start"][:, 2])
+    assert np.abs(height - C.STANDING_BASE_HEIGHT).max() < 0.02
+    g = np.asarray(s.obs["proprio"][:, :3])
+    assert (g[:, 2] < -0.99).all()  # upright
+    assert np.asarray(s.obs["privileged"]["foot_contact"]).all()
+
+
+def test_drop_from_30cm_lands_on_its_feet(tiny_env_batch, fresh):
+    qpos = np.asarray(fresh.pipeline_state.qpos).copy()
+    qpos[:, 2] += 0.3
+    qpos[:, 7:] = C.DEFAULT_POSE
+    s, pos, done = _run(tiny_env_batch, _set_qpos(fresh, qpos), 50)
+    assert not done.any()  # no torso/thigh contact, no tip-over
+    height = pos[-1, :, 2] - np.asarray(fresh.info["start"][:, 2])
+    assert np.abs(height - C.STANDING_BASE_HEIGHT).max() < 0.03
+    g = np.asarray(s.obs["proprio"][:, :3])
+    # On its feet 1 s after the drop. The stance under fixed targets rears a little nose-up after
+    # the impact (the com sits behind the feet's centre), hence the 20 deg pitch bound.
+    assert (np.abs(g[:, 1]) < 0.1).all() and (np.abs(g[:, 0]) < np.sin(np.radians(20))).all()
+    assert np.abs(np.asarray(s.pipeline_state.qvel[:, 2])).max() < 0.2  # not bouncing
+    assert (np.asarray(s.obs["privileged"]["foot_contact"])[:, 2:] == 1).all()  # hind feet down
+
+
+def test_push_changes_velocity_in_its_direction(tiny_env_batch, fresh):
+    s, _, _ = _run(tiny_env_batch, fresh, 25)  # settle
+    push = np.array([[0.8, 0.0], [-0.8, 0.0], [0.0, 0.8], [0.0, -0.8]], np.float32)
+    data = s.pipeline_state
+    s = s.replace(pipeline_state=data.replace(qvel=data.qvel.at[:, :2].add(push)))
+    x0 = np.asarray(s.pipeline_state.qpos[:, :2])
+    s, pos, done = _run(tiny_env_batch, s, 5)
+    assert not done.any()
+    moved = pos[-1, :, :2] - x0
+    for i in range(4):
+        axis = np.argmax(np.abs(push[i]))
+        assert np.sign(moved[i, axis]) == np.sign(push[i, axis]) and abs(moved[i, axis]) > 0.02
+        assert abs(moved[i, 1 - axis]) < abs(moved[i, axis])
+
+
+# ------------------------------------------------------------------------------------ commands
+def _trot(i: int, state, env) -> jax.Array:
+    """Open-loop trot, 2.5 Hz: diagonal pairs swing (knee lifted) while their thighs sweep in the
+    commanded direction, and push back in stance. Only reads the command in the observation."""
+    t = i * env.dt
+    sign = np.sign(np.asarray(state.obs["proprio"][:, -3]))  # commanded vx per env
+    phase = 2 * np.pi * 2.5 * t + np.array([0.0, np.pi, np.pi, 0.0])  # FL, FR, HL, HR
+    sweep = 0.3 * np.sin(phase)  # rad: HipY up = foot forward
+    # Lift (knee flexed) while the foot sweeps the commanded way, so stance pushes the other way.
+    lift = 0.6 * np.clip(sign[:, None] * np.cos(phase)[None], 0.0, None)
+    a = np.zeros((len(sign), 4, 3))
+    a[:, :, 1] = sweep[None]
+    a[:, :, 2] = lift
+    return jnp.asarray(a.reshape(len(sign), 12) / env.cfg.control.action_scale, jnp.float32)
+
+
+def test_command_switches_and_open_loop_trot_follows_it(tiny_env_batch, fresh):
+    env = tiny_env_batch.env
+    n_fwd = env.cfg.forward_steps
+    s, pos, cmds = fresh, [], []
+    for i in range(env.cfg.episode_steps - 1):  # the whole episode but its time-out step
+        s = tiny_env_batch.step(s, _trot(i, s, env))
+        pos.append(np.asarray(s.pipeline_state.qpos[:, 0]))
+        cmds.append(np.asarray(s.info["command"][:, 0]))
+        assert not np.asarray(s.done).any()
+    cmds, pos = np.array(cmds), np.array(pos)
+    speeds = np.asarray(fresh.info["speeds"])
+    # Steps 1..n_fwd-1 are forward, n_fwd on backward (the phase is read after the step).
+    np.testing.assert_allclose(
+        cmds[: n_fwd - 1], np.broadcast_to(speeds[:, 0], cmds[: n_fwd - 1].shape)
+    )
+    np.testing.assert_allclose(
+        cmds[n_fwd - 1 :], -np.broadcast_to(speeds[:, 1], cmds[n_fwd - 1 :].shape)
+    )
+    x0 = np.asarray(fresh.pipeline_state.qpos[:, 0])
+    fwd = pos[n_fwd - 1] - x0
+    bwd = pos[-1] - pos[n_fwd - 1]
+    assert (fwd > 0.05).all(), fwd
+    assert (bwd < -0.05).all(), bwd
+    np.testing.assert_allclose(
+        np.asarray(s.info["forward_progress"]),
+        np.maximum((pos[: n_fwd - 1] - x0).max(axis=0), 0.0),
+        atol=1e-5,
+    )
+    np.testing.assert_allclose(
+        np.asarray(s.info["backward_progress"]),
+        np.maximum((pos[n_fwd - 1] - pos[n_fwd - 1 :]).max(axis=0), 0.0),
+        atol=1e-5,
+    )
+
+
+# ------------------------------------------------------------------------------------ flags
+def _pit_point(env):
+    """World (x, y, floor z) at the middle of the first pit on the centre row of a gaps lane."""
+    terrain, tcfg = env.terrain, env.cfg.terrain
+    h = np.asarray(terrain.heights)
+    y = tcfg.border + (tcfg.terrain_types.index("gaps") + 0.5) * tcfg.lane_width
+    r = int(round((y - terrain.origin[1]) / terrain.resolution))
+    cols = np.nonzero(h[r] < -0.5)[0]
+    runs = np.split(cols, np.nonzero(np.diff(cols) > 1)[0] + 1)
+    run = max(runs, key=len)  # the widest pit: the whole robot fits inside it
+    c_mid = run[len(run) // 2]
+    return (
+        terrain.origin[0] + c_mid * terrain.resolution,
+        terrain.origin[1] + r * terrain.resolution,
+        h[r, c_mid],
+    )
+
+
+def test_termination_and_truncation_on_crafted_states(tiny_env_batch, fresh):
+    env = tiny_env_batch.env
+    qpos = np.asarray(fresh.pipeline_state.qpos).copy()
+    ground = np.asarray(fresh.info["start"][:, 2])
+    # env 0: upside down, torso on the ground.
+    qpos[0, 2], qpos[0, 3:7] = ground[0] + 0.05, (0.0, 1.0, 0.0, 0.0)
+    # env 1: standing on the floor of a pit (fallen into a gap).
+    px, py, pz = _pit_point(env)
+    qpos[1, :3] = (px, py, pz + C.STANDING_BASE_HEIGHT)
+    # env 2: rolled 1.3 rad, high in the air.
+    qpos[2, 2], qpos[2, 3:7] = ground[2] + 1.0, (np.cos(0.65), np.sin(0.65), 0.0, 0.0)
+    s = _set_qpos(fresh, qpos)
+    # env 3: the last step of the episode (time-out).
+    s = s.replace(info=dict(s.info, step=s.info["step"].at[3].set(env.cfg.episode_steps - 1)))
+    out = tiny_env_batch.step(s, jnp.zeros((4, 12)))
+    np.testing.assert_array_equal(np.asarray(out.done), [1, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(out.info["truncation"]), [0, 0, 0, 1])
+    causes = np.asarray(out.info["termination_cause"])
+    np.testing.assert_array_equal(
+        causes,
+        [lite3.CAUSE_BODY_CONTACT, lite3.CAUSE_FALL, lite3.CAUSE_ORIENTATION, lite3.CAUSE_TIMEOUT],
+    )
+    np.testing.assert_array_equal(np.asarray(out.metrics["termination_cause"]), causes)
+    term = np.asarray(out.metrics["reward/termination"])
+    assert (term[:3] < 0).all() and term[3] == 0
+    # Auto-reset: a fresh episode on the lane, first obs already the new one's.
+    np.testing.assert_array_equal(np.asarray(out.info["step"]), [0, 0, 0, 0])
+    np.testing.assert_allclose(
+        np.asarray(out.pipeline_state.qpos[:, :2]), np.asarray(out.info["start"][:, :2]), atol=1e-6
+    )
+    np.testing.assert_allclose(np.asarray(out.obs["depth_age"]), env.cfg.episode.blank_depth_age)
+    # final_obs is the pre-reset observation: env 2's gravity shows its 1.3 rad roll.
+    g = np.asarray(out.info["final_obs"]["proprio"][2, :3])
+    assert g[1] == pytest.approx(-np.sin(1.3), abs=0.05)
+    assert np.asarray(out.obs["proprio"][2, 2]) < -0.99
+
+
+def test_standing_robot_is_not_terminated_next_to_a_pit(tiny_env_batch, fresh):
+    """The fall rule must not fire on a robot standing on a rim with the pit beside it."""
+    env = tiny_env_batch.env
+    px, py, pz = _pit_point(env)
+    h = np.asarray(env.terrain.heights)
+    c = int(round((px - env.terrain.origin[0]) / env.terrain.resolution))
+    r = int(round((py - env.terrain.origin[1]) / env.terrain.resolution))
+    c_rim = c
+    while h[r, c_rim] < -0.5:
+        c_rim -= 1
+    rim_x = env.terrain.origin[0] + (c_rim - 6) * env.terrain.resolution  # 0.3 m before the rim
+    qpos = np.asarray(fresh.pipeline_state.qpos).copy()
+    qpos[:, :3] = (rim_x, py, h[r, c_rim] + C.NOMINAL_BASE_HEIGHT + 0.01)
+    s, _, done = _run(tiny_env_batch, _set_qpos(fresh, qpos), 5)
+    assert not done.any()
+
+
+# ------------------------------------------------------------------------------------ randomisation
+def test_randomisation_draws_within_ranges(tiny_env):
+    cfg = tiny_env.cfg.randomization
+    n_sub = tiny_env.cfg.control.n_substeps
+    p = jax.vmap(lambda k: randomize.sample_params(k, cfg, n_sub))(
+        jax.random.split(jax.random.PRNGKey(0), 2000)
+    )
+    for name in ("friction", "added_mass", "motor_strength", "kp_scale", "kd_scale"):
+        lo, hi = getattr(cfg, name)
+        v = np.asarray(getattr(p, name))
+        assert lo <= v.min() and v.max() <= hi, name
+        assert v.min() < lo + 0.05 * (hi - lo) and v.max() > hi - 0.05 * (hi - lo), name  # spans it
+    com = np.asarray(p.com_shift)
+    assert cfg.com_shift[0] <= com.min() and com.max() <= cfg.com_shift[1]
+    assert set(np.unique(np.asarray(p.delay_substeps))) == set(range(n_sub + 1))
+    vec = np.asarray(jax.vmap(lambda q: randomize.params_vector(q, n_sub))(p))
+    np.testing.assert_allclose(vec[:, 0], np.asarray(p.friction))
+    np.testing.assert_allclose(vec[:, 8], np.asarray(p.delay_substeps) / n_sub)
+    push = np.asarray(
+        jax.vmap(lambda k: randomize.push_velocity(k, cfg))(
+            jax.random.split(jax.random.PRNGKey(1), 500)
+        )
+    )
+    assert np.abs(push).max() <= cfg.push_vel
+    # Applied to the MJX model: only the torso's mass/com and the terrain's friction change.
+    one = jax.tree.map(lambda x: x[0], p)
+    m = randomize.apply_to_model(tiny_env.mjx_model, one, tiny_env._torso, tiny_env._terrain_geom)
+    base = tiny_env.mj_model
+    mass = np.asarray(m.body_mass)
+    assert mass[tiny_env._torso] == pytest.approx(
+        base.body_mass[tiny_env._torso] + float(one.added_mass), abs=1e-5
+    )
+    np.testing.assert_allclose(
+        np.delete(mass, tiny_env._torso), np.delete(base.body_mass, tiny_env._torso), rtol=1e-6
+    )
+    assert float(m.geom_friction[tiny_env._terrain_geom, 0]) == pytest.approx(float(one.friction))
+    disabled = dataclasses.replace(cfg, enabled=False)
+    q = randomize.sample_params(jax.random.PRNGKey(3), disabled, n_sub)
+    assert float(q.friction) == 1.0 and float(q.added_mass) == 0.0 and int(q.delay_substeps) == 0
+
+
+def test_reset_params_in_ranges_and_in_privileged_obs(tiny_env_batch):
+    s = tiny_env_batch.reset(jax.random.PRNGKey(5))
+    cfg = tiny_env_batch.env.cfg.randomization
+    vec = np.asarray(s.obs["privileged"]["params"])
+    lo = (
+        [cfg.friction[0], cfg.added_mass[0]]
+        + [cfg.com_shift[0]] * 3
+        + [cfg.motor_strength[0], cfg.kp_scale[0], cfg.kd_scale[0], 0.0]
+    )
+    hi = (
+        [cfg.friction[1], cfg.added_mass[1]]
+        + [cfg.com_shift[1]] * 3
+        + [cfg.motor_strength[1], cfg.kp_scale[1], cfg.kd_scale[1], cfg.max_delay]
+    )
+    assert (vec >= np.array(lo) - 1e-6).all() and (vec <= np.array(hi) + 1e-6).all()
+    assert len(np.unique(vec[:, 0])) == tiny_env_batch.batch  # each env its own draw
+
+
+def test_same_seed_same_episode(tiny_env_batch):
+    def roll(seed):
+        s = tiny_env_batch.reset(jax.random.PRNGKey(seed))
+        rng = np.random.default_rng(7)
+        out = []
+        for _ in range(8):
+            s = tiny_env_batch.step(s, jnp.asarray(rng.uniform(-0.5, 0.5, (4, 12)), jnp.float32))
+            out.append(np.asarray(s.obs["proprio"]))
+        return np.stack(out), np.asarray(s.obs["depth"])
+
+    a, da = roll(11)
+    b, db = roll(11)
+    c, _ = roll(12)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(da, db)
+    assert not np.allclose(a, c)
+
+
+# ------------------------------------------------------------------------------------ errors
+def test_bad_inputs_raise_clear_errors(tiny_env_batch, fresh):
+    with pytest.raises(ValueError, match="unknown env name 'lite3_nope'"):
+        envs.make("lite3_nope")
+    with pytest.raises(ValueError, match=r"action must have shape \(4, 12\)"):
+        tiny_env_batch.step(fresh, jnp.zeros((4, 11)))
+    with pytest.raises(ValueError, match=r"action must have shape \(12,\)"):
+        tiny_env_batch.env.physics_step(jax.tree.map(lambda x: x[0], fresh), jnp.zeros(13))
+    with pytest.raises(ValueError, match="ControlConfig.kp"):
+        envs.make(config=envs.tiny_config(), control={"kp": -1.0})
+    with pytest.raises(ValueError, match="CommandConfig.t_forward"):
+        envs.make(config=envs.tiny_config(), **{"command.t_forward": -1.0})
+    with pytest.raises(ValueError, match="ControlConfig.collision"):
+        lite3.ControlConfig(collision="everything")
+    with pytest.raises(ValueError, match="RandomizationConfig.friction"):
+        randomize.RandomizationConfig(friction=(1.0, 0.5))
+    with pytest.raises(ValueError, match="has no field 'kpp'"):
+        envs.make(config=envs.tiny_config(), control={"kpp": 1.0})
+    with pytest.raises(ValueError, match="lane_length"):
+        envs.make(config=envs.tiny_config(), command={"t_forward": 30.0})
+
+
+def test_registry_overrides_reach_the_config():
+    from envs.registry import apply_overrides
+
+    cfg = apply_overrides(envs.tiny_config(), {"command.t_forward": 2.0, "control": {"kd": 0.5}})
+    assert cfg.command.t_forward == 2.0 and cfg.control.kd == 0.5
+    assert cfg.command.t_backward == envs.tiny_config().command.t_backward
+    assert (
+        envs.default_config().command.t_forward == 10.0 == envs.default_config().command.t_backward
+    )
