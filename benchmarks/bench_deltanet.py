@@ -49,6 +49,10 @@ SHAPES = {
     "full": [
         Shape("RL", 4096, 320, 4, 32, 32),
         Shape("RL wide", 4096, 320, 2, 64, 64),
+        # The recurrence's fwd+bwd keeps every per-token K x V state: at B = 4096 it does not fit
+        # an 80 GB card, so the speed-up is measured at a quarter of the batch.
+        Shape("RL B/4", 1024, 320, 4, 32, 32),
+        Shape("RL wide B/4", 1024, 320, 2, 64, 64),
         Shape("long", 8, 4096, 8, 64, 64),
     ],
     "tiny": [
