@@ -24,12 +24,11 @@ case "${1:-1}" in
   step terrain 60 python benchmarks/bench_terrain.py --size full --out "$OUT/bench_terrain.md"
   ;;
 2)
-  step env 200 python benchmarks/bench_env.py --size full --out "$OUT/bench_env.md"
-  step estimator 120 python benchmarks/bench_estimator.py --size full --part train --out "$OUT/bench_estimator.md"
-  step memory_bench 250 python -m lf2wb_jax.memory_bench --size full --out-dir /tmp/memory_bench \
-    --out "$OUT/memory_bench.md"
-  cp /tmp/memory_bench/*.png "$OUT/" 2>/dev/null
-  step fla 60 python benchmarks/bench_deltanet.py --size full --fla --chunks 64 --out "$OUT/bench_fla.md"
+  step env 170 python benchmarks/bench_env.py --size full --batches 4096 --out "$OUT/bench_env.md"
+  step memory_bench 250 python -m lf2wb_jax.memory_bench --size full --updates 300 \
+    --out-dir /tmp/memory_bench --out "$OUT/memory_bench.md"
+  cp /tmp/memory_bench/memory_bench.csv /tmp/memory_bench/memory_bench_rmse.png "$OUT/" 2>/dev/null
+  step estimator 110 python benchmarks/bench_estimator.py --size full --part train --out "$OUT/bench_estimator.md"
   ;;
 esac
 tail -n 60 "$log"
