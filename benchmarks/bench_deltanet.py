@@ -231,6 +231,7 @@ def main() -> None:
     )
     parser.add_argument("--reps", type=int, default=None)
     parser.add_argument("--fla", action="store_true", help="also time fla's chunk_delta_rule")
+    parser.add_argument("--shapes", default=None, help="only these shape names, comma separated")
     args = parser.parse_args()
 
     enable_compilation_cache()
@@ -260,13 +261,20 @@ def main() -> None:
     rows = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     ratio = lambda a, b: f"{float(a) / float(b):.2f}x" if _is_number(a) and _is_number(b) else "n/a"
     fla_times = {}
-    for shape in SHAPES[args.size] if fla_run is not None else ():
+    shapes = SHAPES[args.size]
+    if args.shapes is not None:
+        wanted = {name.strip() for name in args.shapes.split(",")}
+        unknown = wanted - {shape.name for shape in shapes}
+        if unknown:
+            parser.error(f"--shapes: unknown {sorted(unknown)}; known {[x.name for x in shapes]}")
+        shapes = [shape for shape in shapes if shape.name in wanted]
+    for shape in shapes if fla_run is not None else ():
         print(f"{shape.name}: fla ...", file=sys.stderr, flush=True)
         try:
             fla_times[shape.name] = fla_run(shape, args.dtype, reps)
         except Exception as err:  # noqa: BLE001
             print(f"  fla failed at {shape}: {err}", file=sys.stderr)
-    for shape in SHAPES[args.size]:
+    for shape in shapes:
         inputs = make_inputs(shape, args.rule, dtype)
         label = f"{shape.name} ({shape.b}, {shape.t}, {shape.h}, {shape.k})"
         results = []

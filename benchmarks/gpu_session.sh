@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The GPU figures of docs/benchmarks.md, in the two parts that fit one 10-minute call each.
-#   bash benchmarks/gpu_session.sh 1   # trainer throughput (paper preset), operators, depth
-#   bash benchmarks/gpu_session.sh 2   # env steps/s, estimator training cost, memory benchmark
+#   bash benchmarks/gpu_session.sh 1   # trainer throughput (paper preset), operators, env steps/s
+#   bash benchmarks/gpu_session.sh 2   # memory benchmark, estimator training cost
+# (The full operator and depth tables: bench_deltanet.py / bench_terrain.py --size full.)
 # Tables, PNGs and one combined log go to $OUT (default ./gpu_out).
 set -u
 OUT=${OUT:-gpu_out}
@@ -18,13 +19,13 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a "$
 python -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" 2>&1 | tail -1 | tee -a "$log"
 case "${1:-1}" in
 1)
-  step train 400 python benchmarks/train_throughput.py --size full --minutes 4 \
+  step train 330 python benchmarks/train_throughput.py --size full --minutes 3 \
     --run-dir /tmp/run_paper --out "$OUT/train_throughput.md" --plot "$OUT/training_curves.png"
-  step deltanet 120 python benchmarks/bench_deltanet.py --size full --out "$OUT/bench_deltanet.md"
-  step terrain 60 python benchmarks/bench_terrain.py --size full --out "$OUT/bench_terrain.md"
+  step deltanet 60 python benchmarks/bench_deltanet.py --size full --shapes "RL B/4,RL wide B/4" \
+    --chunks 32 --out "$OUT/bench_deltanet_b4.md"
+  step env 140 python benchmarks/bench_env.py --size full --batches 4096 --out "$OUT/bench_env.md"
   ;;
 2)
-  step env 170 python benchmarks/bench_env.py --size full --batches 4096 --out "$OUT/bench_env.md"
   step memory_bench 250 python -m lf2wb_jax.memory_bench --size full --updates 300 \
     --out-dir /tmp/memory_bench --out "$OUT/memory_bench.md"
   cp /tmp/memory_bench/memory_bench.csv /tmp/memory_bench/memory_bench_rmse.png "$OUT/" 2>/dev/null

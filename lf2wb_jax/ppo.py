@@ -34,6 +34,9 @@ from lf2wb_jax import normalizer as nz
 
 ENV_AXIS = "envs"
 DEPLOYABLE_KEYS = ("proprio", "depth", "depth_age")
+# A deduplicated window (see `frame_period`) also carries, per step, which stored frame it sees
+# and whether that frame is blank (networks/estimator.py's FRAME_INDEX / FRAME_BLANK).
+FRAME_KEYS = ("depth_frame_index", "depth_frame_blank")
 _LOG_2PI = float(jnp.log(2.0 * jnp.pi))
 
 
@@ -272,7 +275,27 @@ class Networks(NamedTuple):
 
 def deployable(obs: dict) -> dict:
     """The observation keys the estimator and actor may see (no privileged information)."""
-    return {k: obs[k] for k in DEPLOYABLE_KEYS}
+    return {k: obs[k] for k in (*DEPLOYABLE_KEYS, *FRAME_KEYS) if k in obs}
+
+
+def frame_period(env: Any, estimator: Any, env_state: Any) -> int | None:
+    """Control steps per depth frame when the window can store each frame once, else None.
+
+    The camera refreshes every `env.cfg.camera.update_every` steps on a clock shared by the
+    batch (`info["clock"]`, a refresh where clock % period == 0); between refreshes an env's
+    frame only changes by turning blank (an auto-reset's zero frame). Then the window keeps
+    the frames of the refresh steps [F, B, H, W] (F = 1 + ceil((K - 1) / period)) instead of
+    K per env, and the estimator's `sequence` runs its CNN once per frame (it must declare
+    `frame_dedup = True`). Envs or estimators without these get the plain per-step window.
+    """
+    camera = getattr(getattr(env, "cfg", None), "camera", None)
+    period = getattr(camera, "update_every", None)
+    info = getattr(env_state, "info", None)
+    if not getattr(estimator, "frame_dedup", False) or not isinstance(info, dict):
+        return None
+    if "clock" not in info or not isinstance(period, int) or period <= 1:
+        return None
+    return period
 
 
 def normaliser_inputs(obs: dict) -> dict:
@@ -294,6 +317,13 @@ def _quantise_depth(obs: dict, cfg: PPOConfig) -> dict:
     if "depth" not in obs or cfg.depth_dtype == "float32":
         return obs
     return dict(obs, depth=obs["depth"].astype(cfg.depth_dtype))
+
+
+def _empty_frames(obs: dict, num_frames: int, cfg: PPOConfig) -> tuple:
+    """The rollout's frame store: (frames [F, B, H, W], current frame [B, H, W], slot [])."""
+    depth = _quantise_depth(obs, cfg)["depth"]
+    buffer = jnp.zeros((num_frames, *depth.shape), depth.dtype)
+    return buffer, jnp.zeros_like(depth), jnp.zeros((), jnp.int32)
 
 
 def _as_f32_depth(obs: dict) -> dict:
@@ -352,9 +382,31 @@ def collect_window(
     carried (stop_gradient) into the next one.
     """
     params = jax.lax.stop_gradient(state.params)
+    period = frame_period(env, nets.estimator, state.env_state)
+    num_steps = cfg.window_length
+    num_frames = 1 if period is None else 1 + -(-(num_steps - 1) // period)
 
-    def _one_step(carry: tuple, _: None) -> tuple[tuple, tuple]:
-        env_state, est_state, reset, keys, ep_ret, ep_len = carry
+    def _store_depth(
+        frames: tuple, obs: dict, t: jax.Array, clock: jax.Array
+    ) -> tuple[tuple, dict]:
+        """The deduplicated depth store: the frame of each refresh step, once (see frame_period)."""
+        if period is None:
+            return frames, obs
+        buffer, current, slot = frames
+        depth = obs["depth"]
+        fresh = (t == 0) | (clock[0] % period == 0)
+        slot = jnp.where(t == 0, 0, slot + fresh.astype(jnp.int32))
+        current = jnp.where(fresh, depth, current)
+        buffer = jax.lax.dynamic_update_index_in_dim(buffer, current, slot, 0)
+        blank = jnp.any(depth != current, axis=(-2, -1))
+        exact = jnp.all(jnp.where(blank[:, None, None], depth == 0, True))
+        step_obs = {key: v for key, v in obs.items() if key != "depth"}
+        step_obs[FRAME_KEYS[0]] = jnp.broadcast_to(slot, blank.shape)
+        step_obs[FRAME_KEYS[1]] = blank
+        return (buffer, current, slot), dict(step_obs, _dedup_exact=exact)
+
+    def _one_step(carry: tuple, t: jax.Array) -> tuple[tuple, tuple]:
+        env_state, est_state, reset, keys, ep_ret, ep_len, frames = carry
         obs = _quantise_depth(env_state.obs, cfg)
         nobs = apply_normaliser(state.normaliser, _as_f32_depth(obs), cfg)
         est_state, est_out = nets.estimator.step(
@@ -382,8 +434,9 @@ def collect_window(
         physics_ok = jnp.all(jnp.isfinite(next_state.reward)) & _all_finite(next_state.obs)
         ep_ret = ep_ret * (1.0 - done)
         ep_len = ep_len * (1.0 - done)
+        frames, stored_obs = _store_depth(frames, obs, t, env_state.info.get("clock"))
         step_data = (
-            obs,
+            stored_obs,
             reset,
             action,
             log_prob,
@@ -395,7 +448,7 @@ def collect_window(
             truncation,
             final_value,
         )
-        carry = (next_state, est_state, done > 0, keys, ep_ret, ep_len)
+        carry = (next_state, est_state, done > 0, keys, ep_ret, ep_len, frames)
         return carry, (step_data, finished, env_metrics, physics_ok)
 
     carry0 = (
@@ -405,12 +458,22 @@ def collect_window(
         state.action_keys,
         state.episode_return,
         state.episode_length,
+        _empty_frames(state.env_state.obs, num_frames, cfg) if period is not None else (),
     )
     carry, (data, finished, env_metrics, physics_ok) = jax.lax.scan(
-        _one_step, carry0, None, length=cfg.window_length
+        _one_step, carry0, jnp.arange(num_steps, dtype=jnp.int32)
     )
-    env_state, est_state, prev_done, keys, ep_ret, ep_len = carry
+    env_state, est_state, prev_done, keys, ep_ret, ep_len, frames = carry
     window = Window(*data, est_start=state.est_state)
+    dedup_metrics = {}
+    if period is not None:
+        obs = dict(window.obs, depth=frames[0])  # [F, B, H, W]: time-major like the rest
+        exact = obs.pop("_dedup_exact")
+        window = window._replace(obs=obs)
+        # 1.0 unless a frame changed between refreshes other than to blank (replay inexact).
+        dedup_metrics["rollout/depth_dedup_exact"] = _reduce(
+            jnp.mean(exact.astype(jnp.float32)), axis_name
+        )
     new_state = state._replace(
         env_state=env_state,
         est_state=jax.lax.stop_gradient(est_state),
@@ -430,8 +493,9 @@ def collect_window(
         "episode/length": _reduce(jnp.sum(finished[2]), axis_name, "sum") / safe,
         "env/physics_finite": _reduce(jnp.all(physics_ok).astype(jnp.float32), axis_name),
     }
-    for k, v in env_metrics.items():
-        metrics[f"env/{k}"] = _reduce(jnp.mean(v), axis_name)
+    metrics.update(dedup_metrics)
+    for name, v in env_metrics.items():
+        metrics[f"env/{name}"] = _reduce(jnp.mean(v), axis_name)
     curriculum = env_state.info.get("curriculum") if isinstance(env_state.info, dict) else None
     level = (
         curriculum.get("level")

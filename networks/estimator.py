@@ -32,6 +32,11 @@ State = Any
 
 # The deployable observation keys the estimator may read (never "privileged").
 OBS_KEYS: tuple[str, ...] = ("proprio", "depth", "depth_age")
+# Optional keys of a deduplicated window for `sequence` (the camera refreshes every few steps):
+# obs["depth"] then holds the unique frames [B, F, H_d, W_d]; step t of env b sees frame
+# obs[FRAME_INDEX][b, t] (int32 [B, T]), or an all-zero frame where obs[FRAME_BLANK][b, t].
+FRAME_INDEX = "depth_frame_index"
+FRAME_BLANK = "depth_frame_blank"
 
 
 def _default_map_shape() -> tuple[int, int]:
@@ -136,19 +141,31 @@ class MLP(nn.Module):
 
 
 class DepthEncoder(nn.Module):
-    """f_cnn: depth [N, H_d, W_d] (m) and frame age [N] (s) -> features [N, depth_features]."""
+    """f_cnn: depth [N, H_d, W_d] (m) and frame age [N] (s) -> features [N, depth_features].
+
+    In two halves for the deduplicated replay: `age=None` gives the image features only
+    ([N, C], before the age enters); `features=` (with `depth=None`) applies the age layer to them.
+    """
 
     cfg: EstimatorConfig
 
     @nn.compact
-    def __call__(self, depth: Array, age: Array) -> Array:
+    def __call__(
+        self, depth: Array | None, age: Array | None, features: Array | None = None
+    ) -> Array:
         c = self.cfg
-        x = (depth / c.max_depth)[..., None]
-        for ch, k, s in zip(c.cnn_channels, c.cnn_kernels, c.cnn_strides, strict=True):
-            x = nn.elu(nn.Conv(ch, (k, k), strides=(s, s), padding="SAME")(x))
-        x = x.reshape(x.shape[0], -1)
+        if features is None:
+            x = (depth / c.max_depth)[..., None]
+            layers = zip(c.cnn_channels, c.cnn_kernels, c.cnn_strides, strict=True)
+            for i, (ch, k, s) in enumerate(layers):
+                conv = nn.Conv(ch, (k, k), strides=(s, s), padding="SAME", name=f"Conv_{i}")
+                x = nn.elu(conv(x))
+            features = x.reshape(x.shape[0], -1)
+        if age is None:
+            return features
         age = (age / c.frame_period)[:, None]
-        return nn.elu(nn.Dense(c.depth_features)(jnp.concatenate([x, age], axis=-1)))
+        dense = nn.Dense(c.depth_features, name="Dense_0")
+        return nn.elu(dense(jnp.concatenate([features, age], axis=-1)))
 
 
 def _chunked(fn: Callable[..., Array], chunk: int, *xs: Array) -> Array:
@@ -169,13 +186,43 @@ class ChunkedDepthEncoder(nn.Module):
     cfg: EstimatorConfig
 
     @nn.compact
-    def __call__(self, depth: Array, age: Array) -> Array:
-        """depth [N, H_d, W_d] (m), age [N] (s) -> [N, depth_features]."""
+    def __call__(
+        self,
+        depth: Array,
+        age: Array,
+        frame_index: Array | None = None,
+        blank: Array | None = None,
+    ) -> Array:
+        """depth [N, H_d, W_d] (m), age [N] (s) -> [N, depth_features].
+
+        Deduplicated form (`frame_index` given): depth holds B x F unique frames [B, F, H_d, W_d],
+        step (b, t) sees frame `frame_index[b, t]` of its env, or a blank (all-zero) frame where
+        `blank[b, t]`; age, frame_index, blank are [B, T]. The CNN runs once per unique frame
+        (and once on the blank frame), its features are gathered per step, then the age layer
+        runs per step: the same arithmetic per step as the plain form. Returns [B * T, C].
+        """
         encoder = DepthEncoder(self.cfg, parent=None)  # unbound: applied functionally per chunk
-        init = lambda rng: encoder.init(rng, jnp.zeros_like(depth[:1]), jnp.zeros_like(age[:1]))
-        params = self.param("cnn", lambda rng: init(rng)["params"])
-        encode = lambda d, a: encoder.apply({"params": params}, d, a)
-        return _chunked(jax.checkpoint(encode), self.cfg.cnn_chunk, depth, age)
+        frame = depth.reshape(-1, *depth.shape[-2:])[:1]
+        init = lambda rng: encoder.init(
+            rng, jnp.zeros_like(frame), jnp.zeros_like(age.reshape(-1)[:1])
+        )
+        params = {"params": self.param("cnn", lambda rng: init(rng)["params"])}
+        chunk = self.cfg.cnn_chunk
+        if frame_index is None:
+            encode = lambda d, a: encoder.apply(params, d, a)
+            return _chunked(jax.checkpoint(encode), chunk, depth, age)
+        b, f = depth.shape[:2]
+        image = jax.checkpoint(lambda d: encoder.apply(params, d, None))
+        feats = _chunked(image, chunk, depth.reshape(b * f, *depth.shape[2:]))
+        zero = image(jnp.zeros_like(frame))  # [1, C]: the blank frame's features
+        # Gather inside the (rematerialised) chunks: no [B * T, C] copy of the features is kept.
+        rows = (jnp.arange(b, dtype=jnp.int32)[:, None] * f + frame_index).reshape(-1)
+
+        def head(row: Array, is_blank: Array, a: Array) -> Array:
+            x = jnp.where(is_blank[:, None], zero, jnp.take(feats, row, axis=0))
+            return encoder.apply(params, None, a, features=x)
+
+        return _chunked(jax.checkpoint(head), chunk, rows, blank.reshape(-1), age.reshape(-1))
 
 
 class EstimatorNet(nn.Module):
@@ -194,9 +241,9 @@ class EstimatorNet(nn.Module):
         self.vel_head = MLP(c.vel_hidden, 3)
         self.depth_encoder = ChunkedDepthEncoder(c)
 
-    def _tokens(self, depth: Array, age: Array, proprio: Array) -> Array:
-        """[N, H_d, W_d], [N], [N, D_o] -> tokens [N, d_model]."""
-        z_d = self.depth_encoder(depth, age)
+    def _tokens(self, depth: Array, age: Array, proprio: Array, *dedup: Array) -> Array:
+        """[N, H_d, W_d], [N], [N, D_o] -> tokens [N, d_model] (`dedup`: ChunkedDepthEncoder's)."""
+        z_d = self.depth_encoder(depth, age, *dedup)
         x = jnp.concatenate([z_d, nn.elu(self.proprio_encoder(proprio))], axis=-1)
         return x if self.token_proj is None else self.token_proj(x)
 
@@ -216,13 +263,20 @@ class EstimatorNet(nn.Module):
     ) -> tuple[State, EstimatorOutput]:
         b, t = resets.shape
         flat = lambda x: x.reshape(b * t, *x.shape[2:])
-        x = self._tokens(flat(obs["depth"]), flat(obs["depth_age"]), flat(obs["proprio"]))
+        if FRAME_INDEX in obs:  # deduplicated frames [B, F, H_d, W_d] (see `dedup_frames`)
+            dedup = (obs[FRAME_INDEX], obs[FRAME_BLANK])
+            x = self._tokens(obs["depth"], obs["depth_age"], flat(obs["proprio"]), *dedup)
+        else:
+            x = self._tokens(flat(obs["depth"]), flat(obs["depth_age"]), flat(obs["proprio"]))
         state, ys = self.backbone.sequence(state, x.reshape(b, t, -1), resets)
         return state, self._heads(ys)
 
 
 class Estimator:
     """The estimator behind the backbone-style interface (a thin wrapper around EstimatorNet)."""
+
+    # `sequence` accepts deduplicated depth (FRAME_INDEX / FRAME_BLANK, see `dedup_frames`).
+    frame_dedup = True
 
     def __init__(self, cfg: EstimatorConfig) -> None:
         self.cfg = cfg
@@ -256,7 +310,24 @@ class Estimator:
 
 def deployable(obs: Mapping[str, Array]) -> dict[str, Array]:
     """The keys the estimator and actor may read (drops "privileged" before anything traces it)."""
-    return {key: obs[key] for key in OBS_KEYS}
+    return {key: obs[key] for key in (*OBS_KEYS, FRAME_INDEX, FRAME_BLANK) if key in obs}
+
+
+def dedup_frames(depth: Array, frame_start: Array) -> tuple[Array, Array, Array]:
+    """Split a window's depth [B, T, H_d, W_d] into `sequence`'s deduplicated form.
+
+    frame_start [T] bool: steps where a new frame may appear for the whole batch (the camera
+    tick; step 0 is always one). Between them an env's frame may only turn blank (all zero,
+    an auto-reset). Returns (frames [B, F, H_d, W_d] with F = sum(frame_start), frame_index
+    [B, T], blank [B, T]). Not jittable (F is data-dependent): for tests and offline windows.
+    """
+    frame_start = jnp.asarray(frame_start).at[0].set(True)
+    slot = jnp.cumsum(frame_start) - 1
+    frames = depth[:, jnp.flatnonzero(frame_start)]
+    index = jnp.broadcast_to(slot, depth.shape[:2]).astype(jnp.int32)
+    seen = jnp.take_along_axis(frames, index[..., None, None], axis=1)
+    blank = jnp.any(depth != seen, axis=(-2, -1))
+    return frames, index, blank
 
 
 def estimator_loss(

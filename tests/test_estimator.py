@@ -22,6 +22,7 @@ from networks.actor_critic import tiny_config as tiny_ac_config
 from networks.estimator import (
     Estimator,
     EstimatorConfig,
+    dedup_frames,
     estimator_loss,
     example_obs,
     tiny_config,
@@ -87,6 +88,41 @@ def test_step_over_window_equals_sequence(est):
     s_a, out_a = scan_steps(params, obs, resets)
     s_b, out_b = sequence(params, estimator.initial_state(B), obs, resets)
     for a, b in zip(jax.tree.leaves((s_a, out_a)), jax.tree.leaves((s_b, out_b)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
+
+
+def test_deduplicated_frames_equal_per_step_depth_and_step(est):
+    """A 10 Hz-style window (a new frame every 5 steps, blanks after resets) given as unique frames
+    + per-step index/blank: `sequence` == per-step depth `sequence` == `step`, gradients too."""
+    estimator, params, obs, resets, sequence = est
+    fresh = jnp.arange(T) % 5 == 2  # + step 0: frames start at steps 0, 2, 7
+    slot = jnp.cumsum(fresh.at[0].set(True)) - 1
+    depth = obs["depth"][:, jnp.array([0, 2, 7])][:, slot]
+    blank = jnp.zeros((B, T), bool).at[1, 4:7].set(True).at[2, :2].set(True)
+    plain = dict(obs, depth=jnp.where(blank[..., None, None], 0.0, depth))
+    frames, index, is_blank = dedup_frames(plain["depth"], fresh)
+    assert frames.shape == (B, 3, *DEPTH) and bool(jnp.any(is_blank))
+    dedup = dict(plain, depth=frames, depth_frame_index=index, depth_frame_blank=is_blank)
+    state = estimator.initial_state(B)
+
+    def loss(p, o):
+        s, out = estimator.sequence(p, state, o, resets)
+        return jnp.sum(jnp.square(out.map)) + jnp.sum(out.base_vel), (s, out)
+
+    grad = jit(jax.grad(loss, has_aux=True))
+    (g_a, (s_a, out_a)), (g_b, (s_b, out_b)) = grad(params, plain), grad(params, dedup)
+    for a, b in zip(jax.tree.leaves((s_a, out_a)), jax.tree.leaves((s_b, out_b)), strict=True):
+        np.testing.assert_array_equal(a, b)  # same per-step arithmetic, only the CNN deduplicated
+    for a, b in zip(jax.tree.leaves(g_a), jax.tree.leaves(g_b), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(a))))
+
+    def body(s, inp):
+        return estimator.step(params, s, *inp)
+
+    xs = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), (plain, resets))
+    s_c, out_c = jit(lambda xs: jax.lax.scan(body, state, xs))(xs)
+    out_c = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out_c)
+    for a, b in zip(jax.tree.leaves((s_c, out_c)), jax.tree.leaves((s_b, out_b)), strict=True):
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
 
 

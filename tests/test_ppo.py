@@ -294,3 +294,27 @@ def test_replay_reproduces_rollout_policy_exactly(replay):
     _, aux, _ = replay
     np.testing.assert_allclose(aux["ppo/kl"], 0.0, atol=1e-6)
     np.testing.assert_allclose(aux["ppo/clip_fraction"], 0.0)
+
+
+def test_real_env_window_stores_each_frame_once_and_replays_exactly(tiny_trainer):
+    """Lite3 (10 Hz depth, shared clock): the window keeps one frame per camera refresh, every
+    step's depth is reproduced exactly, and the replay gives ratio 1 at the rollout's params."""
+    cfg, nets, env = tiny_trainer.cfg.ppo, tiny_trainer.nets, tiny_trainer.env
+    state = tiny_trainer.init(jax.random.PRNGKey(0))
+    period = ppo.frame_period(env, nets.estimator, state.env_state)
+    assert period == env.cfg.camera.update_every > 1
+
+    def run(s):
+        s1, w, metrics = ppo.collect_window(cfg, env, nets, s)
+        batch = _batch(cfg, nets, s1, w)
+        _, aux = ppo.minibatch_loss(s1.params, cfg, nets, s1.normaliser, batch)
+        return w, metrics, aux
+
+    window, metrics, aux = fast_call(run, state)
+    k, b = cfg.window_length, cfg.num_envs
+    assert window.obs["depth"].shape[:2] == (1 + -(-(k - 1) // period), b)
+    assert window.obs["depth_frame_index"].shape == (k, b)
+    np.testing.assert_array_equal(window.obs["depth_frame_index"][:, 0], np.arange(k) // period)
+    assert float(metrics["rollout/depth_dedup_exact"]) == 1.0
+    np.testing.assert_allclose(aux["ppo/kl"], 0.0, atol=1e-6)
+    np.testing.assert_allclose(aux["ppo/clip_fraction"], 0.0)
