@@ -7,7 +7,9 @@ from pathlib import Path
 
 import jax
 
-DEFAULT_CACHE_DIR = Path(os.environ.get("LF2WB_JAX_CACHE", Path.home() / ".cache" / "lf2wb_jax" / "jax"))
+DEFAULT_CACHE_DIR = Path(
+    os.environ.get("LF2WB_JAX_CACHE", Path.home() / ".cache" / "lf2wb_jax" / "jax")
+)
 
 
 def enable_compilation_cache(cache_dir: str | os.PathLike | None = None) -> Path:
