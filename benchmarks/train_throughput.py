@@ -75,6 +75,9 @@ def main() -> None:
         "--minutes", type=float, default=None, help="training time (compile excluded)"
     )
     parser.add_argument("--num-envs", type=int, default=None)
+    parser.add_argument(
+        "--num-devices", type=int, default=None, help="local GPUs to use (default: all)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="write the Markdown table here")
     parser.add_argument("--plot", type=Path, default=None, help="write the curves PNG here")
     parser.add_argument("--run-dir", type=Path, default=None)
@@ -87,6 +90,8 @@ def main() -> None:
     overrides = {"run.iterations": 100_000, "run.checkpoint_every": 100_000, "run.progress": True}
     if args.num_envs is not None:
         overrides["ppo.num_envs"] = args.num_envs
+    if args.num_devices is not None:
+        overrides["run.num_devices"] = args.num_devices
     cfg = make_config(preset, backbone=args.backbone, run_dir=str(run_dir), overrides=overrides)
 
     t0 = time.perf_counter()
@@ -100,7 +105,7 @@ def main() -> None:
     device = jax.devices()[0]
     table = [
         f"Training throughput ({args.size}: preset {preset}, {cfg.backbone}), "
-        f"device: {device.device_kind} x {len(jax.devices())} ({jax.default_backend()})",
+        f"device: {device.device_kind} x {trainer.mesh.size} of {len(jax.devices())} ({jax.default_backend()})",
         "",
         "| quantity | value |",
         "|---|---:|",
