@@ -139,7 +139,10 @@ def gae(
     dones = dones.astype(values.dtype)
     truncations = truncations.astype(values.dtype)
     next_values = jnp.concatenate([values[1:], last_value[None]], axis=0)
-    next_values = jnp.where(dones > 0, truncations * final_values, next_values)
+    # A select, not truncations * final_values: V(final_obs) of a termination must not enter at
+    # all (0 * NaN is NaN, e.g. after a non-finite physics state).
+    bootstrap = jnp.where(truncations > 0, final_values, 0.0)
+    next_values = jnp.where(dones > 0, bootstrap, next_values)
     deltas = rewards + gamma * next_values - values
     decay = gamma * lam * (1.0 - dones)
 

@@ -95,6 +95,17 @@ def test_truncation_bootstraps_with_final_value_and_termination_does_not():
     )
 
 
+def test_termination_ignores_a_non_finite_final_value():
+    """V(final_obs) of a terminated step (e.g. a non-finite physics state) must not leak in."""
+    r = jnp.array([[1.0], [2.0], [3.0]])
+    v = jnp.array([[0.5], [0.25], [0.75]])
+    d = jnp.array([[0.0], [1.0], [0.0]])
+    fv = jnp.array([[0.0], [jnp.nan], [0.0]])
+    adv, ret = ppo.gae(r, v, d, jnp.zeros_like(d), fv, jnp.array([4.0]), 0.9, 0.8)
+    assert bool(jnp.all(jnp.isfinite(adv))) and bool(jnp.all(jnp.isfinite(ret)))
+    np.testing.assert_allclose(adv[1, 0], 2.0 - 0.25, rtol=1e-6)
+
+
 @pytest.mark.parametrize("clip_v", [True, False])
 def test_ppo_loss_terms_match_numpy(clip_v):
     rng = np.random.default_rng(3)
