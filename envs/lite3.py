@@ -483,6 +483,12 @@ class Lite3Env(Env):
             dt=self.dt,
         )
         reward, terms = rewards.compute_reward(reward_in, cfg.rewards)
+        # A physics blow-up ends the episode (CAUSE_NONFINITE); its NaN terms must not reach GAE,
+        # where advantage normalisation would spread them to every env: score a bare termination.
+        terms = {
+            k: v if k == "termination" else jnp.where(finite, v, 0.0) for k, v in terms.items()
+        }
+        reward = jnp.where(finite, reward, terms["termination"])
 
         # Episode bookkeeping for the curriculum and the evaluation protocols.
         phase = (step >= cfg.forward_steps).astype(jnp.int32)

@@ -360,6 +360,21 @@ def test_termination_and_truncation_on_crafted_states(tiny_env_batch, fresh):
     assert np.asarray(out.obs["proprio"][2, 2]) < -0.99
 
 
+def test_physics_blow_up_terminates_with_a_finite_reward(tiny_env_batch, fresh):
+    qvel = fresh.pipeline_state.qvel.at[1, 0].set(jnp.nan)
+    s = fresh.replace(pipeline_state=fresh.pipeline_state.replace(qvel=qvel))
+    out = tiny_env_batch.step(s, jnp.zeros((4, 12)))
+    assert np.asarray(out.done)[1] == 1 and np.asarray(out.info["truncation"])[1] == 0
+    assert np.asarray(out.info["termination_cause"])[1] == lite3.CAUSE_NONFINITE
+    reward = np.asarray(out.reward)
+    assert np.isfinite(reward).all()
+    assert reward[1] == pytest.approx(float(np.asarray(out.metrics["reward/termination"])[1]))
+    assert reward[1] < 0
+    for key, value in out.metrics.items():
+        if key.startswith("reward/"):
+            assert np.isfinite(np.asarray(value)).all(), key
+
+
 def test_standing_robot_is_not_terminated_next_to_a_pit(tiny_env_batch, fresh):
     """The fall rule must not fire on a robot standing on a rim with the pit beside it."""
     env = tiny_env_batch.env
