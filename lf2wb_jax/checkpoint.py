@@ -131,19 +131,23 @@ def config_differences(
     )
 
 
-def read_config(directory: str | Path, step: int | None = None) -> tuple[dict[str, Any], int]:
-    """The config stored with checkpoint `step` (default: latest complete) and that step."""
+def _restore_item(directory: str | Path, step: int | None, item: str, args: Any) -> tuple[Any, int]:
+    """One item of checkpoint `step` (default: latest complete) and that step."""
     manager = open_manager(directory, max_to_keep=None)
     try:
         step = manager.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no complete checkpoint in {directory}")
-        restored = manager.restore(
-            step, args=ocp.args.Composite(**{CONFIG_ITEM: ocp.args.JsonRestore()})
-        )
-        return dict(restored[CONFIG_ITEM]), step
+        restored = manager.restore(step, args=ocp.args.Composite(**{item: args}))
+        return restored[item], step
     finally:
         manager.close()
+
+
+def read_config(directory: str | Path, step: int | None = None) -> tuple[dict[str, Any], int]:
+    """The config stored with checkpoint `step` (default: latest complete) and that step."""
+    config, step = _restore_item(directory, step, CONFIG_ITEM, ocp.args.JsonRestore())
+    return dict(config), step
 
 
 def check_config(directory: str | Path, current: Mapping[str, Any], step: int | None = None) -> int:
@@ -190,14 +194,4 @@ def restore(
 
 def restore_policy(directory: str | Path, step: int | None = None) -> Any:
     """The "policy" item ({"params", "normaliser"} as nested dicts of arrays) of checkpoint `step`."""
-    manager = open_manager(directory, max_to_keep=None)
-    try:
-        step = manager.latest_step() if step is None else step
-        if step is None:
-            raise FileNotFoundError(f"no complete checkpoint in {directory}")
-        restored = manager.restore(
-            step, args=ocp.args.Composite(**{POLICY_ITEM: ocp.args.StandardRestore()})
-        )
-        return restored[POLICY_ITEM]
-    finally:
-        manager.close()
+    return _restore_item(directory, step, POLICY_ITEM, ocp.args.StandardRestore())[0]
