@@ -1,8 +1,9 @@
 """Per-environment terrain curriculum (legged_gym's rule) for the forward-then-backward task.
 
 Each environment owns a lane (level, terrain type). When its episode ends it moves one level up
-if it covered most of both the commanded forward and backward distance without falling, one level
-down if it covered little on average, and stays otherwise. Environments that solve the top level
+if it covered most of both the commanded forward and backward distance and was not terminated
+(no fall, no body contact, no tip-over), one level down if either phase covered little, and stays
+otherwise. Environments that solve the top level
 are sent to a uniformly random level, so the hardest lanes never hold the whole population.
 The type column never changes (types are spread evenly over environments at init).
 """
@@ -22,8 +23,10 @@ from envs.terrain import TerrainConfig
 class CurriculumConfig:
     """Thresholds on the covered fraction of the commanded distance (per phase, in [0, 1])."""
 
-    promote_threshold: float = 0.8  # both phases must reach this fraction (and no fall)
-    demote_threshold: float = 0.4  # the mean of the two phases below this: one level down
+    promote_threshold: float = 0.8  # both phases must reach this fraction (and no termination)
+    # Either phase below this: one level down. The weaker phase decides, not the mean: a robot
+    # that walks forward well but cannot come back has not mastered the lane.
+    demote_threshold: float = 0.4
     max_init_level: int = 4  # initial levels are uniform in [0, max_init_level]
 
     def __post_init__(self) -> None:
@@ -72,19 +75,20 @@ def update_curriculum(
     rng: jax.Array,
     cfg: CurriculumConfig,
     num_levels: int,
-    fell: jax.Array | None = None,
+    terminated: jax.Array | None = None,
 ) -> CurriculumState:
     """New lanes [N] for environments whose episode is `done` [N]; others keep theirs.
 
     forward_progress, backward_progress [N]: distance covered in each phase divided by the
     commanded distance of that phase (a robot that fell mid-way reports what it had covered).
-    fell [N] bool (optional): terminated by a fall; blocks promotion.
+    terminated [N] bool (optional): the episode ended by a termination (fall, body contact,
+    tip-over), not a time-out; blocks promotion.
     """
     fwd = jnp.clip(forward_progress, 0.0, 1.0)
     bwd = jnp.clip(backward_progress, 0.0, 1.0)
-    ok = jnp.ones_like(done, dtype=bool) if fell is None else ~fell
+    ok = jnp.ones_like(done, dtype=bool) if terminated is None else ~terminated
     promote = done & ok & (fwd >= cfg.promote_threshold) & (bwd >= cfg.promote_threshold)
-    demote = done & ~promote & (0.5 * (fwd + bwd) < cfg.demote_threshold)
+    demote = done & ~promote & (jnp.minimum(fwd, bwd) < cfg.demote_threshold)
     level = state.level + promote.astype(jnp.int32) - demote.astype(jnp.int32)
     random_level = jax.random.randint(rng, level.shape, 0, num_levels, dtype=jnp.int32)
     level = jnp.where(level >= num_levels, random_level, jnp.maximum(level, 0))

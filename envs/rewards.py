@@ -17,7 +17,10 @@ class RewardConfig:
     """Scales of the reward terms (0 switches a term off) and their shape parameters.
 
     As in legged_gym, the step reward is sum_i scale_i * term_i * dt, so the scales are per second
-    and do not change meaning with the control rate.
+    and do not change meaning with the control rate. With `only_positive_rewards` the sum of every
+    term but `termination` is clipped at 0 and the termination penalty is added after the clip
+    (legged_gym's order): an alive step never scores below 0, so ending an episode early only ever
+    forfeits reward, and the penalty still marks the termination.
     """
 
     tracking_lin_vel: float = 1.5
@@ -29,7 +32,9 @@ class RewardConfig:
     collision: float = -10.0
     feet_stumble: float = -1.0
     feet_air_time: float = 1.0
-    action_rate: float = -0.1
+    # legged_gym's -0.01: at -0.1 the initial exploration noise (std 1 per joint, so
+    # E|a_t - a_{t-1}|^2 = 24) alone cost -0.048 per step, more than tracking earns (0.04).
+    action_rate: float = -0.01
     torques: float = -1e-5
     dof_acc: float = -2.5e-7
     dof_pos_limits: float = -10.0
@@ -39,7 +44,7 @@ class RewardConfig:
     base_height_target: float = STANDING_BASE_HEIGHT  # m above the terrain under the base
     soft_dof_pos_limit: float = 0.9  # fraction of the joint range that is free of penalty
     air_time_target: float = 0.25  # s, swing time that earns no air-time reward
-    only_positive_rewards: bool = False  # legged_gym's clip of the step total at 0
+    only_positive_rewards: bool = True  # legged_gym's clip of the alive total at 0
 
     def __post_init__(self) -> None:
         if self.tracking_sigma <= 0.0:
@@ -139,7 +144,7 @@ def compute_reward(x: RewardInputs, cfg: RewardConfig) -> tuple[jax.Array, dict[
     """The step reward [] and each term's scaled contribution (`scale * value * dt`) by name."""
     values = term_values(x, cfg)
     scaled = {k: getattr(cfg, k) * v * x.dt for k, v in values.items()}
-    total = sum(scaled.values())
+    alive = sum(v for k, v in scaled.items() if k != "termination")
     if cfg.only_positive_rewards:
-        total = jnp.maximum(total, 0.0)
-    return jnp.asarray(total, jnp.float32), scaled
+        alive = jnp.maximum(alive, 0.0)
+    return jnp.asarray(alive + scaled["termination"], jnp.float32), scaled

@@ -1,9 +1,18 @@
-"""Orbax checkpoints of a whole TrainState plus the resolved config that produced it.
+"""Orbax checkpoints of a TrainState plus the resolved config that produced it.
+
+Two kinds, written side by side by the trainer:
+- full (`state` + `policy` + `config`): the whole TrainState, every env's MJX state included
+  (about 376 MiB at the paper preset); `--resume` from it continues bit-exactly.
+- compact (`compact` + `config`, about 16 MiB at the paper preset): parameters, optimiser,
+  normaliser, learning rate, RNG, per-env sampling keys and curriculum lanes, iteration. The env
+  state is re-initialised on the saved lanes when it is resumed, so it continues the run (not
+  bit-exactly) on a fresh machine, where the full one is too large to bring along.
 
 Saves are atomic (Orbax writes into a temporary directory and renames it once complete), so a
 kill mid-save leaves the previous checkpoint as the latest complete one; `latest_step` only
 sees finalised checkpoints (Orbax's own bookkeeping, not a glob over directory names).
-Restoring checks the stored config against the current one before any array is read.
+Restoring checks the stored config against the current one before any array is read. Arrays are
+restored onto this machine's devices whatever machine wrote them (a GPU checkpoint loads on a CPU).
 """
 
 from __future__ import annotations
@@ -22,6 +31,8 @@ import orbax.checkpoint as ocp
 STATE_ITEM = "state"  # the whole TrainState (resume)
 POLICY_ITEM = "policy"  # {"params", "normaliser"} alone: what evaluation/export load
 CONFIG_ITEM = "config"
+COMPACT_ITEM = "compact"  # the compact checkpoint (see the module docstring)
+ARRAY_ITEMS = (STATE_ITEM, POLICY_ITEM, COMPACT_ITEM)
 # Fields that may legitimately change between a run and its resume (length, logging, paths).
 RESUMABLE_FIELDS = (
     "run.iterations",
@@ -35,6 +46,8 @@ RESUMABLE_FIELDS = (
     "run.num_devices",
     "run.tensorboard",
     "run.fast_compile",
+    "run.time_budget_min",
+    "run.init_from",
 )
 
 
@@ -45,10 +58,12 @@ class ConfigMismatchError(ValueError):
 def open_manager(directory: str | Path, max_to_keep: int | None = 3) -> ocp.CheckpointManager:
     """An Orbax manager over `directory` (created if missing) keeping the newest `max_to_keep`."""
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+    # Handlers named up front (not inferred from the first save) so that a fresh process can read
+    # an item's metadata before restoring it (see `_local_target`).
+    handlers: dict[str, Any] = {name: ocp.StandardCheckpointHandler() for name in ARRAY_ITEMS}
+    handlers[CONFIG_ITEM] = ocp.JsonCheckpointHandler()
     return ocp.CheckpointManager(
-        Path(directory).absolute(),
-        options=options,
-        item_names=(STATE_ITEM, POLICY_ITEM, CONFIG_ITEM),
+        Path(directory).absolute(), options=options, item_handlers=handlers
     )
 
 
@@ -70,6 +85,22 @@ def save(
     if policy is not None:
         items[POLICY_ITEM] = ocp.args.StandardSave(policy)
     manager.save(step, args=ocp.args.Composite(**items), force=True)
+
+
+def save_compact(
+    manager: ocp.CheckpointManager, step: int, compact: Any, config: Mapping[str, Any]
+) -> None:
+    """Start an (async, atomic) save of a compact checkpoint (see `compact_tree`) as `step`."""
+    items = {
+        COMPACT_ITEM: ocp.args.StandardSave(compact),
+        CONFIG_ITEM: ocp.args.JsonSave(dict(config)),
+    }
+    manager.save(step, args=ocp.args.Composite(**items), force=True)
+
+
+def directory_bytes(path: str | Path) -> int:
+    """Total size in bytes of the files under `path`."""
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
 
 
 def _fill_empty(tree: Any) -> Any:
@@ -131,17 +162,43 @@ def config_differences(
     )
 
 
-def _restore_item(directory: str | Path, step: int | None, item: str, args: Any) -> tuple[Any, int]:
-    """One item of checkpoint `step` (default: latest complete) and that step."""
+def _restore_item(
+    directory: str | Path, step: int | None, item: str, args: Any | None = None
+) -> tuple[Any, int]:
+    """One item of checkpoint `step` (default: latest complete) and that step.
+
+    `args` None restores an array item onto this process's first device (`_local_target`).
+    """
     manager = open_manager(directory, max_to_keep=None)
     try:
         step = manager.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no complete checkpoint in {directory}")
+        if args is None:
+            args = ocp.args.StandardRestore(_local_target(manager, step, item, directory))
         restored = manager.restore(step, args=ocp.args.Composite(**{item: args}))
         return restored[item], step
     finally:
         manager.close()
+
+
+def _local_target(manager: ocp.CheckpointManager, step: int, item: str, directory: Any) -> Any:
+    """ShapeDtypeStructs of a stored array item on this process's first device.
+
+    Orbax refuses a target-less restore on another topology (a GPU checkpoint read on a CPU).
+    """
+    metadata = manager.item_metadata(step)[item]
+    if metadata is None:
+        raise FileNotFoundError(f"checkpoint {directory} step {step} has no {item!r} item")
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.tree.map(
+        lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device), metadata.tree
+    )
+
+
+def has_item(directory: str | Path, step: int, item: str) -> bool:
+    """Whether checkpoint `step` in `directory` holds `item` (e.g. POLICY_ITEM, COMPACT_ITEM)."""
+    return (Path(directory) / str(step) / item).is_dir()
 
 
 def read_config(directory: str | Path, step: int | None = None) -> tuple[dict[str, Any], int]:
@@ -193,5 +250,35 @@ def restore(
 
 
 def restore_policy(directory: str | Path, step: int | None = None) -> Any:
-    """The "policy" item ({"params", "normaliser"} as nested dicts of arrays) of checkpoint `step`."""
-    return _restore_item(directory, step, POLICY_ITEM, ocp.args.StandardRestore())[0]
+    """{"params", "normaliser"} (nested dicts of arrays) of checkpoint `step` (default latest).
+
+    From the "policy" item of a full checkpoint, or from the "compact" item of a compact one.
+    """
+    manager = open_manager(directory, max_to_keep=None)
+    try:
+        step = manager.latest_step() if step is None else step
+    finally:
+        manager.close()
+    if step is None:
+        raise FileNotFoundError(f"no complete checkpoint in {directory}")
+    if has_item(directory, step, POLICY_ITEM):
+        return _restore_item(directory, step, POLICY_ITEM)[0]
+    compact = _restore_item(directory, step, COMPACT_ITEM)[0]
+    return {"params": compact["params"], "normaliser": compact["normaliser"]}
+
+
+def restore_compact(
+    directory: str | Path,
+    abstract: Any,
+    current_config: Mapping[str, Any] | None = None,
+    step: int | None = None,
+) -> tuple[Any, int]:
+    """The compact item of checkpoint `step` (default latest) onto `abstract`'s shardings.
+
+    `abstract` is the `compact_tree` of an abstract TrainState (ShapeDtypeStructs with
+    shardings); with `current_config` the stored config is checked first.
+    """
+    if current_config is not None:
+        step = check_config(directory, current_config, step)
+    tree, step = _restore_item(directory, step, COMPACT_ITEM, ocp.args.StandardRestore(abstract))
+    return tree, step

@@ -53,6 +53,13 @@ class RunConfig:
     # XLA backend optimisation off: ~2.5x faster compiles, slower steps (the CPU tiny preset,
     # where compiling dominates); never for timing runs.
     fast_compile: bool = False
+    # Wall-clock budget of one `train` call in minutes, compile included: the loop stops after
+    # the iteration that crosses it and checkpoints, so a run fits a time-limited machine.
+    time_budget_min: float | None = None
+    # Warm start (a fresh run only): parameters and observation statistics from this run dir /
+    # checkpoint dir (full or compact), whose config may differ (a staged schedule); the
+    # optimiser, learning rate, curriculum and iteration count start afresh.
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.env_name not in env_registry.names():
@@ -65,6 +72,10 @@ class RunConfig:
                 raise ValueError(f"run.{name} must be a positive integer, got {value!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"run.seed must be a non-negative integer, got {self.seed!r}")
+        if self.time_budget_min is not None and not self.time_budget_min > 0:
+            raise ValueError(
+                f"run.time_budget_min must be > 0 or None, got {self.time_budget_min!r}"
+            )
         if self.num_devices is not None and self.num_devices < 1:
             raise ValueError(f"run.num_devices must be >= 1 or None, got {self.num_devices!r}")
 
@@ -105,6 +116,12 @@ class TrainConfig:
     def env_steps_per_iteration(self) -> int:
         """Environment steps collected by one update (num_envs x window_length)."""
         return self.ppo.num_envs * self.ppo.window_length
+
+    @property
+    def gradient_steps_per_million(self) -> float:
+        """Gradient steps the learner takes per million env steps (epochs x minibatches / data)."""
+        steps = self.ppo.num_epochs * self.ppo.num_minibatches
+        return steps * 1e6 / self.env_steps_per_iteration
 
 
 def paper_config() -> TrainConfig:
@@ -277,7 +294,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str]:
     """Parse the training command line into (config, preset name).
 
     `--preset tiny|paper` picks the defaults (default: `default_preset()`); `--backbone`,
-    `--seed`, `--run-dir` and `--resume` are shortcuts for their config fields; every other
+    `--seed`, `--run-dir`, `--resume`, `--time-budget-min` and `--init-from` are shortcuts for
+    their config fields; every other
     field is `--<section>.<field>` (e.g. `--ppo.learning-rate 3e-4`, `--env.command.t-forward 8`).
     """
     import sys
@@ -290,13 +308,24 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str]:
     backbone, rest = _shortcut(rest, "--backbone")
     seed, rest = _shortcut(rest, "--seed")
     run_dir, rest = _shortcut(rest, "--run-dir")
+    budget, rest = _shortcut(rest, "--time-budget-min")
+    init_from, rest = _shortcut(rest, "--init-from")
     resume = "--resume" in rest
     rest = [a for a in rest if a != "--resume"]
+    if resume and run_dir is None and not any(a.startswith("--run.run-dir") for a in rest):
+        raise ValueError("--resume needs --run-dir DIR: the run directory to continue")
     base = make_config(
         preset, backbone=backbone, seed=None if seed is None else int(seed), run_dir=run_dir
     )
-    if resume:
-        base = apply_overrides(base, {"run.resume": True})
+    extra: dict[str, Any] = {"run.resume": True} if resume else {}
+    if budget is not None:
+        try:
+            extra["run.time_budget_min"] = float(budget)
+        except ValueError:
+            raise ValueError(f"--time-budget-min needs minutes, got {budget!r}") from None
+    if init_from is not None:
+        extra["run.init_from"] = init_from
+    base = apply_overrides(base, extra)
     cfg = tyro.cli(
         TrainConfig,
         default=base,
@@ -304,7 +333,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str]:
         prog="train.py",
         description=(
             "Train the LF2WB estimator + policy with windowed PPO. Shortcuts: --preset tiny|paper, "
-            f"--backbone {{{','.join(BACKBONES)}}}, --seed N, --run-dir DIR, --resume."
+            f"--backbone {{{','.join(BACKBONES)}}}, --seed N, --run-dir DIR, --resume, "
+            "--time-budget-min MIN, --init-from RUN_OR_CHECKPOINT."
         ),
     )
     return cfg, preset

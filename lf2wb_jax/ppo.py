@@ -10,17 +10,22 @@ Everything here is a pure function of a `TrainState`; `make_train_step` returns 
 `update_fn` that runs data parallel with `jax.shard_map` over a mesh axis of environments (params
 replicated, gradients and statistics averaged over the global batch).
 
-Minibatch composition is device-count independent: environment i belongs to minibatch
-(i mod num_minibatches) and only the order of the minibatches is shuffled each epoch (rsl_rl's
-recurrent generator does not shuffle environments either: they are exchangeable samples). With
-a contiguous split of environments over devices this gives each device an equal share of every
-minibatch, so 1 and D devices compute the same update to floating-point tolerance.
+Minibatches are whole windows of environments, reshuffled every epoch (purejaxrl's rule: shuffle
+environments, never time). The environments are cut into consecutive blocks of num_minibatches;
+each epoch draws a random permutation per block (keyed by the epoch and the block's global index)
+and minibatch m takes the env at position perm[m] of every block. So every minibatch holds one env
+of each block, which mixes the terrain types (env i has type i mod 6; the old rule, env i in
+minibatch i mod M, gave every minibatch only {flat, stairs, mixed} or {steps, gaps, offset gaps}
+for even M), and, with a contiguous split of environments over devices in whole blocks, each device
+holds an equal share of every minibatch and 1 and D devices compute the same update to
+floating-point tolerance.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
@@ -46,8 +51,12 @@ class PPOConfig:
 
     num_envs: int = 4096
     window_length: int = 320  # K, control steps per rollout window (6.4 s at 50 Hz)
-    num_epochs: int = 5
-    num_minibatches: int = 4
+    # 4 epochs x 64 minibatches of 64 whole windows: 256 gradient steps per 1.31 M env steps,
+    # 195 per million (rsl_rl's legged_gym setting takes about 200; 5 x 4 took 15, too few to
+    # learn from the data). Each epoch still reads every window once, so the learner's cost
+    # hardly grows with the minibatch count (docs/training.md has the measurement).
+    num_epochs: int = 4
+    num_minibatches: int = 64
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
@@ -60,10 +69,19 @@ class PPOConfig:
     desired_kl: float = 0.01  # target of the adaptive-KL schedule
     lr_min: float = 1e-5
     lr_max: float = 1e-2
-    max_grad_norm: float = 1.0
+    max_grad_norm: float = 1.0  # clipped per part (estimator, actor-critic), not jointly
+    # The estimator's own fixed learning rate (None: it follows the policy's adaptive one). The
+    # adaptive-KL rate reacts to the policy's KL and may climb to lr_max, far above what a
+    # supervised sequence model tolerates.
+    estimator_learning_rate: float | None = 1e-3
     est_coef: float = 1.0  # alpha
+    # L_est = lambda_m |m_hat - m|^2 + lambda_v |v_hat - v|^2, squared norms (the paper's), i.e.
+    # summed over the 275 map cells and the 3 velocity components, averaged over steps.
     map_coef: float = 1.0  # lambda_m
     vel_coef: float = 1.0  # lambda_v
+    # The map target is clipped to +-this (m): a 1.3 m pit would otherwise dominate the squared
+    # error while the policy only needs to know "deep"; legged_gym clips its height samples too.
+    map_target_clip: float = 1.0
     policy_grad_into_estimator: bool = True  # PPO gradients also shape the estimator
     normalize_observations: bool = True
     obs_clip: float = 5.0
@@ -81,7 +99,14 @@ class PPOConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"ppo.{name} must be in [0, 1], got {value!r}")
-        for name in ("clip_eps", "learning_rate", "desired_kl", "lr_min", "lr_max"):
+        for name in (
+            "clip_eps",
+            "learning_rate",
+            "desired_kl",
+            "lr_min",
+            "lr_max",
+            "map_target_clip",
+        ):
             value = getattr(self, name)
             if not value > 0.0:
                 raise ValueError(f"ppo.{name} must be > 0, got {value!r}")
@@ -89,6 +114,11 @@ class PPOConfig:
             value = getattr(self, name)
             if not value >= 0.0:
                 raise ValueError(f"ppo.{name} must be >= 0, got {value!r}")
+        if self.estimator_learning_rate is not None and not self.estimator_learning_rate > 0.0:
+            raise ValueError(
+                "ppo.estimator_learning_rate must be > 0 or None, got "
+                f"{self.estimator_learning_rate!r}"
+            )
         if not self.max_grad_norm > 0.0:
             raise ValueError(f"ppo.max_grad_norm must be > 0, got {self.max_grad_norm!r}")
         if not self.obs_clip > 0.0:
@@ -365,10 +395,17 @@ def policy_values(
 
 
 def critic_value(nets: Networks, params: Any, nobs: dict) -> jax.Array:
-    """V(privileged map, base velocity, proprio, physical params) [..]."""
+    """V(privileged map, base velocity, proprio, physical params, contact and clock) [..]."""
+    from networks.actor_critic import critic_extras
+
     priv = nobs["privileged"]
     return nets.actor_critic.critic(
-        params["actor_critic"], priv["map"], priv["base_vel"], nobs["proprio"], priv["params"]
+        params["actor_critic"],
+        priv["map"],
+        priv["base_vel"],
+        nobs["proprio"],
+        priv["params"],
+        critic_extras(priv),
     )
 
 
@@ -556,9 +593,12 @@ def minibatch_loss(
         cfg.clip_value_loss,
     )
     priv = batch.obs["privileged"]
-    map_mse = jnp.mean(jnp.square(est_out.map - priv["map"]))
-    vel_mse = jnp.mean(jnp.square(est_out.base_vel - priv["base_vel"]))
-    est_loss = cfg.map_coef * map_mse + cfg.vel_coef * vel_mse
+    map_target = jnp.clip(priv["map"], -cfg.map_target_clip, cfg.map_target_clip)
+    map_sq = jnp.sum(jnp.square(est_out.map - map_target), axis=(-2, -1))  # |m_hat - m|^2
+    vel_sq = jnp.sum(jnp.square(est_out.base_vel - priv["base_vel"]), axis=-1)  # |v_hat - v|^2
+    est_loss = cfg.map_coef * jnp.mean(map_sq) + cfg.vel_coef * jnp.mean(vel_sq)
+    map_mse = jnp.mean(map_sq) / math.prod(map_target.shape[-2:])
+    vel_mse = jnp.mean(vel_sq) / priv["base_vel"].shape[-1]
     total = (
         terms.policy
         + cfg.value_coef * terms.value
@@ -580,22 +620,58 @@ def minibatch_loss(
     return total, aux
 
 
+PARTS = ("estimator", "actor_critic")  # the parameter subtrees, each clipped and stepped apart
+
+
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
-    """Global-norm clipping then Adam's scaling; the (adaptive) learning rate is applied outside."""
-    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.scale_by_adam(eps=1e-8))
+    """Per part (estimator, actor-critic): global-norm clipping then Adam's scaling.
+
+    Learning rates are applied outside (the actor-critic's is adaptive). Clipping each part on its
+    own keeps the estimator's supervised gradient, whose scale has nothing to do with the policy's,
+    from shrinking the policy step under one joint norm.
+    """
+    part = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.scale_by_adam(eps=1e-8))
+    return optax.multi_transform({name: part for name in PARTS}, {name: name for name in PARTS})
 
 
-def _minibatch(tree: Any, index: jax.Array, num_minibatches: int, time_major: bool) -> Any:
-    """Environments i with i mod num_minibatches == index, as batch-major [Bm, ...]."""
+def apply_updates(params: Any, updates: Any, lr: jax.Array, cfg: PPOConfig) -> Any:
+    """params - rate * update per part: the estimator at its own rate (if set), the rest at `lr`."""
+    est_lr = lr if cfg.estimator_learning_rate is None else cfg.estimator_learning_rate
+    rates = {"estimator": est_lr, "actor_critic": lr}
+    return {
+        name: jax.tree.map(lambda p, u, r=rates[name]: p - r * u, params[name], updates[name])
+        for name in params
+    }
+
+
+def minibatch_slots(
+    key: jax.Array, num_blocks: int, num_minibatches: int, first_block: jax.Array | int = 0
+) -> jax.Array:
+    """[num_minibatches, num_blocks] int32: minibatch m takes position slots[m, q] of block q.
+
+    Blocks are consecutive runs of num_minibatches environments; block q (local) has the global
+    index first_block + q and its own random permutation from `key`, so the assignment depends on
+    the global env index only, not on how many devices share the blocks.
+    """
+    blocks = first_block + jnp.arange(num_blocks)
+    perms = jax.vmap(lambda q: jax.random.permutation(jax.random.fold_in(key, q), num_minibatches))(
+        blocks
+    )
+    return perms.T.astype(jnp.int32)
+
+
+def _minibatch(tree: Any, slots: jax.Array, num_minibatches: int, time_major: bool) -> Any:
+    """The environments q * num_minibatches + slots[q] of every block q, batch-major [Bm, ...].
+
+    `slots` [num_blocks] is one row of `minibatch_slots`; time-major leaves [T, B, ...] come back
+    as [Bm, T, ...] with time in order, batch-major leaves [B, ...] as [Bm, ...].
+    """
+    index = jnp.arange(slots.shape[0]) * num_minibatches + slots
 
     def _take(x: jax.Array) -> jax.Array:
         if time_major:
-            t, b = x.shape[:2]
-            y = x.reshape(t, b // num_minibatches, num_minibatches, *x.shape[2:])
-            return jnp.swapaxes(jnp.take(y, index, axis=2), 0, 1)
-        b = x.shape[0]
-        y = x.reshape(b // num_minibatches, num_minibatches, *x.shape[1:])
-        return jnp.take(y, index, axis=1)
+            return jnp.swapaxes(jnp.take(x, index, axis=1), 0, 1)
+        return jnp.take(x, index, axis=0)
 
     return jax.tree.map(_take, tree)
 
@@ -638,11 +714,11 @@ def optimise_window(
     tx = make_optimizer(cfg)
     grad_fn = jax.value_and_grad(minibatch_loss, has_aux=True)
 
-    def _sgd_step(carry: tuple, index: jax.Array) -> tuple[tuple, dict]:
+    def _sgd_step(carry: tuple, slots: jax.Array) -> tuple[tuple, dict]:
         params, opt_state, lr = carry
-        batch = _minibatch(time_major, index, cfg.num_minibatches, time_major=True)
+        batch = _minibatch(time_major, slots, cfg.num_minibatches, time_major=True)
         batch = batch._replace(
-            est_start=_minibatch(window.est_start, index, cfg.num_minibatches, False)
+            est_start=_minibatch(window.est_start, slots, cfg.num_minibatches, False)
         )
         (_, aux), grads = grad_fn(params, cfg, nets, state.normaliser, batch)
         # Local minibatch shares are equal, so the mean of local means is the global mean.
@@ -650,19 +726,23 @@ def optimise_window(
         aux = _reduce(aux, axis_name)
         lr = adapt_learning_rate(lr, aux["ppo/kl"], cfg)
         updates, opt_state = tx.update(grads, opt_state, params)
-        params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
-        aux = dict(aux, **{"ppo/grad_norm": optax.tree.norm(grads)})
+        params = apply_updates(params, updates, lr, cfg)
+        norms = {f"ppo/grad_norm_{name}": optax.tree.norm(grads[name]) for name in PARTS}
+        aux = dict(aux, **{"ppo/grad_norm": optax.tree.norm(grads)}, **norms)
         return (params, opt_state, lr), aux
 
-    # Epochs x minibatches as one flat scan (one loop level less to compile): each epoch visits
-    # every minibatch once, in its own random order.
+    # Epochs x minibatches as one flat scan (one loop level less to compile): each epoch draws a
+    # fresh assignment of environments to minibatches and visits every minibatch once.
     rng, epoch_rng = jax.random.split(state.rng)
     epoch_keys = jax.random.split(epoch_rng, cfg.num_epochs)
-    order = jax.vmap(lambda k: jax.random.permutation(k, cfg.num_minibatches))(epoch_keys).reshape(
-        -1
-    )
+    num_local = window.reward.shape[1]
+    num_blocks = num_local // cfg.num_minibatches
+    first = 0 if axis_name is None else jax.lax.axis_index(axis_name) * num_blocks
+    slots = jax.vmap(lambda k: minibatch_slots(k, num_blocks, cfg.num_minibatches, first))(
+        epoch_keys
+    ).reshape(-1, num_blocks)  # [epochs x minibatches, blocks]
     (params, opt_state, lr), aux = jax.lax.scan(
-        _sgd_step, (state.params, state.opt_state, state.learning_rate), order
+        _sgd_step, (state.params, state.opt_state, state.learning_rate), slots
     )
     metrics = {k: jnp.mean(v) for k, v in aux.items()}
     # Fresh statistics only after the update: rollout and replay both used the same ones.
@@ -712,10 +792,16 @@ def init_params(nets: Networks, rng: jax.Array, obs: dict) -> Any:
     }
 
 
-def init_state(cfg: PPOConfig, env: Any, nets: Networks, rng: jax.Array) -> TrainState:
-    """A fresh TrainState for `cfg.num_envs` environments (global, unsharded computation)."""
+def init_state(
+    cfg: PPOConfig, env: Any, nets: Networks, rng: jax.Array, lanes: Any | None = None
+) -> TrainState:
+    """A fresh TrainState for `cfg.num_envs` environments (global, unsharded computation).
+
+    `lanes` = (level [N], terrain_type [N]) starts every env on that curriculum lane (the env's
+    `reset_on_lanes`; a resumed compact checkpoint) instead of the initial distribution.
+    """
     k_env, k_params, k_act, k_rng = jax.random.split(rng, 4)
-    env_state = env.reset(k_env)
+    env_state = env.reset(k_env) if lanes is None else env.reset_on_lanes(k_env, *lanes)
     n = cfg.num_envs
     lead = jax.tree.leaves(env_state)[0].shape[0]
     if lead != n:

@@ -6,14 +6,17 @@
     rows = read_metrics(run_dir)                  # the JSONL scalars, one dict per iteration
     policy = load_policy(run_dir)                 # config, params, normaliser, networks
 
-A run directory holds `config.json` (the resolved config), `metrics.jsonl`, `tb/` (TensorBoard)
-and `checkpoints/` (Orbax: the whole TrainState + the config, saved atomically).
+A run directory holds `config.json` (the resolved config), `metrics.jsonl`, `tb/` (TensorBoard),
+`checkpoints/` (Orbax: the whole TrainState + the config, saved atomically) and `compact/` (the
+compact checkpoints: everything but the env state, small enough to carry to another machine;
+see lf2wb_jax/checkpoint.py). `--resume` continues from whichever of the two is newer.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import functools
 import json
 import math
 import signal
@@ -34,6 +37,7 @@ from lf2wb_jax.normalizer import NormaliserState, normalise
 from lf2wb_jax.sharding import initialize_distributed, is_main_process, make_mesh
 
 CHECKPOINT_DIR = "checkpoints"
+COMPACT_DIR = "compact"
 METRICS_FILE = "metrics.jsonl"
 CONFIG_FILE = "config.json"
 
@@ -244,24 +248,53 @@ def _scalars(metrics: dict[str, jax.Array]) -> dict[str, float]:
     return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
 
-def _prepare_run_dir(cfg: TrainConfig, run_dir: Path) -> int | None:
-    """Check resume / fresh-start rules before anything is compiled; return the resume step."""
-    ckpt_dir = run_dir / CHECKPOINT_DIR
-    latest = ckpt.latest_step(ckpt_dir)
+class ResumePoint(NamedTuple):
+    """Where a resume continues from: the checkpoint directory, its step, and its kind."""
+
+    directory: Path
+    step: int
+    compact: bool
+
+
+def _resume_point(run_dir: Path) -> ResumePoint | None:
+    """The newest complete checkpoint of a run, full or compact (full wins a tie: bit-exact)."""
+    full = ckpt.latest_step(run_dir / CHECKPOINT_DIR)
+    compact = ckpt.latest_step(run_dir / COMPACT_DIR)
+    if full is None and compact is None:
+        return None
+    if compact is None or (full is not None and full >= compact):
+        return ResumePoint(run_dir / CHECKPOINT_DIR, full, False)
+    return ResumePoint(run_dir / COMPACT_DIR, compact, True)
+
+
+def _prepare_run_dir(cfg: TrainConfig, run_dir: Path) -> ResumePoint | None:
+    """Check resume / fresh-start rules before anything is compiled; return the resume point."""
+    point = _resume_point(run_dir)
     if cfg.run.resume:
-        if latest is None:
-            raise FileNotFoundError(f"--resume: no complete checkpoint in {ckpt_dir}")
-        ckpt.check_config(ckpt_dir, to_dict(cfg), latest)
-        if latest >= cfg.run.iterations:
-            print(
-                f"run {run_dir} already has {latest} >= run.iterations={cfg.run.iterations} iterations"
+        if point is None:
+            raise FileNotFoundError(
+                f"--resume: no complete checkpoint in {run_dir / CHECKPOINT_DIR} or "
+                f"{run_dir / COMPACT_DIR}"
             )
-        return latest
-    if latest is not None:
+        ckpt.check_config(point.directory, to_dict(cfg), point.step)
+        if point.step >= cfg.run.iterations:
+            print(
+                f"run {run_dir} already has {point.step} >= run.iterations={cfg.run.iterations} "
+                "iterations"
+            )
+        return point
+    if point is not None:
         raise FileExistsError(
-            f"{run_dir} already holds checkpoints (latest step {latest}): pass --resume to continue "
-            "it, or a new --run-dir"
+            f"{run_dir} already holds checkpoints (latest step {point.step}): pass --resume to "
+            "continue it, or a new --run-dir"
         )
+    if cfg.run.init_from is not None:
+        source = Path(cfg.run.init_from)
+        if not source.exists():
+            raise FileNotFoundError(f"--init-from: {source} does not exist")
+        directory, step = _find_checkpoint_dir(source)
+        if (step if step is not None else ckpt.latest_step(directory)) is None:
+            raise FileNotFoundError(f"--init-from: no complete checkpoint in {directory}")
     return None
 
 
@@ -278,38 +311,53 @@ def train(
     `stop_after` ends the loop after that many iterations of this call, `time_budget_s` after
     the iteration that crosses that many seconds (compile excluded); both checkpoint on exit.
     """
+    t_call = time.perf_counter()
     run_dir = resolve_run_dir(cfg)
-    resume_step = _prepare_run_dir(cfg, run_dir)
+    point = _prepare_run_dir(cfg, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    if is_main_process():
+    main = is_main_process()
+    if main:
         save_config(cfg, run_dir / CONFIG_FILE, preset)
+        print(f"run directory: {run_dir}", flush=True)
     trainer = trainer if trainer is not None else build_trainer(cfg)
     if ckpt.config_differences(to_dict(trainer.cfg), to_dict(cfg)):
         raise ValueError("train(): `trainer` was built from a different config")
 
     key = jax.random.PRNGKey(cfg.run.seed)
-    if resume_step is None:
+    if point is None:
         state = trainer.init(key)
         start = 0
+        if cfg.run.init_from is not None:
+            state = warm_start(state, cfg.run.init_from)
+            if main:
+                print(f"initialised parameters and normaliser from {cfg.run.init_from}")
+    elif point.compact:
+        state, start = _restore_compact(trainer, cfg, key, point)
+        if main:
+            print(
+                f"resuming from the compact checkpoint {point.directory / str(start)}: env states "
+                "re-initialised on the saved lanes (not bit-exact)"
+            )
     else:
-        abstract = jax.eval_shape(trainer.init_fn, key)
-        shardings = ppo.state_shardings(abstract, trainer.mesh)
-        target = jax.tree.map(
-            lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings
+        state, start = ckpt.restore(
+            point.directory, _state_target(trainer, key), to_dict(cfg), point.step
         )
-        state, start = ckpt.restore(run_dir / CHECKPOINT_DIR, target, to_dict(cfg), resume_step)
         state = ppo.TrainState(*state) if not isinstance(state, ppo.TrainState) else state
 
+    if main and "update" not in trainer.compiled:
+        print(f"compiling the update ({_COMPILE_HINT})", flush=True)
     t0 = time.perf_counter()
     update = trainer.compile_update(state)
     compile_s = time.perf_counter() - t0
     total = cfg.run.iterations
     end = total if stop_after is None else min(total, start + stop_after)
+    budget_s = None if cfg.run.time_budget_min is None else 60.0 * cfg.run.time_budget_min
     manager = ckpt.open_manager(run_dir / CHECKPOINT_DIR, cfg.run.keep_checkpoints)
+    compact_manager = ckpt.open_manager(run_dir / COMPACT_DIR, cfg.run.keep_checkpoints)
     log = MetricsLog(run_dir, cfg.run.tensorboard, start)
     bar = _progress(cfg, start, total)
     steps_per_iter = cfg.env_steps_per_iteration
-    saved = start if resume_step is not None else None
+    saved = start if point is not None else None
     last: dict[str, float] = {}
     wall0 = time.perf_counter()
     try:
@@ -338,8 +386,11 @@ def train(
                     log.write(scalars)
                 if time_budget_s is not None and time.perf_counter() - wall0 >= time_budget_s:
                     end = it
+                if budget_s is not None and time.perf_counter() - t_call >= budget_s:
+                    end = it
                 if it % cfg.run.checkpoint_every == 0 or it == total or it == end:
                     ckpt.save(manager, it, state, to_dict(cfg), policy=_policy_tree(state))
+                    ckpt.save_compact(compact_manager, it, compact_tree(state), to_dict(cfg))
                     saved = it
                 _show(bar, scalars, last)
     except TrainingDiverged as err:
@@ -355,16 +406,153 @@ def train(
         )
         raise
     finally:
-        manager.wait_until_finished()
-        manager.close()
+        for m in (manager, compact_manager):
+            m.wait_until_finished()
+            m.close()
         log.close()
         if bar is not None:
             bar.close()
+    if main and saved is not None:
+        _print_outputs(run_dir, saved)
     return run_dir
+
+
+_COMPILE_HINT = (
+    "first run: about 70 s for the paper preset on an H100, under a minute for the tiny preset "
+    "on a CPU; seconds when JAX's compilation cache already holds it"
+)
+
+
+def _print_outputs(run_dir: Path, step: int) -> None:
+    """Where the run wrote its results (the compact checkpoint with its size)."""
+    compact = run_dir / COMPACT_DIR / str(step)
+    size = ckpt.directory_bytes(compact) / 2**20 if compact.exists() else float("nan")
+    print(f"metrics: {run_dir / METRICS_FILE} (TensorBoard: {run_dir / 'tb'})")
+    print(
+        f"checkpoint: {run_dir / CHECKPOINT_DIR / str(step)} (whole TrainState, bit-exact resume)"
+    )
+    print(f"compact checkpoint: {compact} ({size:.1f} MiB; resumes on any machine)")
 
 
 def _policy_tree(state: ppo.TrainState) -> dict[str, Any]:
     return {"params": state.params, "normaliser": state.normaliser}
+
+
+def _lanes(env_state: Any) -> tuple[jax.Array, jax.Array] | None:
+    """(level [N], terrain_type [N]) of an env state with a curriculum, else None."""
+    info = getattr(env_state, "info", None)
+    curriculum = info.get("curriculum") if isinstance(info, dict) else None
+    if isinstance(curriculum, dict) and "level" in curriculum:
+        return curriculum["level"], curriculum["terrain_type"]
+    return None
+
+
+def compact_tree(state: ppo.TrainState) -> dict[str, Any]:
+    """What a compact checkpoint holds: everything of `state` but the env and estimator state.
+
+    The per-env curriculum lanes (level, terrain type) are kept, so a resumed run restarts its
+    envs where they were in the curriculum.
+    """
+    tree = {
+        "params": state.params,
+        "opt_state": state.opt_state,
+        "normaliser": state.normaliser,
+        "learning_rate": state.learning_rate,
+        "rng": state.rng,
+        "iteration": state.iteration,
+        "action_keys": state.action_keys,
+    }
+    lanes = _lanes(state.env_state)
+    if lanes is not None:
+        tree["curriculum"] = {"level": lanes[0], "terrain_type": lanes[1]}
+    return tree
+
+
+def _state_target(trainer: Trainer, key: jax.Array) -> ppo.TrainState:
+    """The TrainState's ShapeDtypeStructs with this mesh's shardings (a restore target)."""
+    abstract = jax.eval_shape(trainer.init_fn, key)
+    shardings = ppo.state_shardings(abstract, trainer.mesh)
+    return jax.tree.map(
+        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings
+    )
+
+
+def _restore_compact(
+    trainer: Trainer, cfg: TrainConfig, key: jax.Array, point: ResumePoint
+) -> tuple[ppo.TrainState, int]:
+    """A TrainState from a compact checkpoint: fresh envs (on the saved lanes), the rest restored."""
+    target = _state_target(trainer, key)
+    tree, step = ckpt.restore_compact(
+        point.directory, compact_tree(target), to_dict(cfg), point.step
+    )
+    # A new env key per resume step: the restarted episodes do not repeat the run's first ones.
+    env_key = jax.random.fold_in(key, step)
+    lanes = None
+    if "curriculum" in tree:
+        lanes = (tree["curriculum"]["level"], tree["curriculum"]["terrain_type"])
+    shardings = jax.tree.map(lambda t: t.sharding, target)
+    init = jax.jit(
+        functools.partial(ppo.init_state, cfg.ppo, trainer.env, trainer.nets),
+        out_shardings=shardings,
+    )
+    fresh = init(env_key, lanes)
+    state = fresh._replace(
+        params=tree["params"],
+        opt_state=tree["opt_state"],
+        normaliser=tree["normaliser"],
+        learning_rate=tree["learning_rate"],
+        rng=tree["rng"],
+        iteration=tree["iteration"],
+        action_keys=tree["action_keys"],
+    )
+    return state, step
+
+
+def _keyed_leaves(tree: Any) -> dict[str, Any]:
+    return {
+        jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
+    }
+
+
+def _match_tree(target: Any, source: Any, what: str, origin: str) -> Any:
+    """`source`'s arrays in `target`'s structure and shardings; ValueError naming any mismatch."""
+    have = _keyed_leaves(source)
+    problems = []
+    paths = jax.tree_util.tree_leaves_with_path(target)
+    for path, leaf in paths:
+        name = jax.tree_util.keystr(path)
+        if name not in have:
+            problems.append(f"{what}{name}: missing")
+        elif tuple(have[name].shape) != tuple(leaf.shape):
+            problems.append(f"{what}{name}: shape {tuple(have[name].shape)} != {tuple(leaf.shape)}")
+    if problems:
+        raise ValueError(
+            f"--init-from {origin}: its networks differ from this config's ({len(problems)} "
+            "parameters): " + "; ".join(problems[:8]) + ("; ..." if len(problems) > 8 else "")
+        )
+    leaves = [
+        jax.device_put(jnp.asarray(have[jax.tree_util.keystr(p)], leaf.dtype), leaf.sharding)
+        for p, leaf in paths
+    ]
+    return jax.tree_util.tree_unflatten(jax.tree.structure(target), leaves)
+
+
+def warm_start(state: ppo.TrainState, source: str | Path) -> ppo.TrainState:
+    """`state` with parameters and normaliser statistics from a run / checkpoint at `source`.
+
+    The source's config may differ (env, curriculum, PPO schedule) as long as the networks have
+    the same parameter shapes; optimiser, learning rate, envs and iteration stay `state`'s.
+    """
+    directory, step = _find_checkpoint_dir(Path(source))
+    tree = ckpt.restore_policy(directory, step)
+    params = _match_tree(state.params, tree["params"], "params", str(source))
+    norm = tree["normaliser"]
+    normaliser = NormaliserState(
+        count=_match_tree(state.normaliser.count, norm["count"], "normaliser.count", str(source)),
+        mean=_match_tree(state.normaliser.mean, norm["mean"], "normaliser.mean", str(source)),
+        var=_match_tree(state.normaliser.var, norm["var"], "normaliser.var", str(source)),
+    )
+    return state._replace(params=params, normaliser=normaliser)
 
 
 def _progress(cfg: TrainConfig, start: int, total: int) -> Any:
@@ -442,8 +630,12 @@ class LoadedPolicy:
 
 
 def _find_checkpoint_dir(path: Path) -> tuple[Path, int | None]:
-    """(checkpoint directory, step or None) from a run dir, its checkpoints/ or one step dir."""
-    if (path / CHECKPOINT_DIR).is_dir():
+    """(checkpoint directory, step or None) from a run dir, its checkpoints/ or compact/, or one
+    step dir. A run dir gives whichever of checkpoints/ and compact/ is newer (full on a tie)."""
+    if (path / CHECKPOINT_DIR).is_dir() or (path / COMPACT_DIR).is_dir():
+        point = _resume_point(path)
+        if point is not None:
+            return point.directory, None
         return path / CHECKPOINT_DIR, None
     if path.name.isdigit() and path.parent.is_dir():
         return path.parent, int(path.name)
@@ -453,7 +645,8 @@ def _find_checkpoint_dir(path: Path) -> tuple[Path, int | None]:
 def load_policy(path: str | Path, step: int | None = None) -> LoadedPolicy:
     """Load config, parameters and normaliser from a run dir / checkpoint dir / step dir.
 
-    Only the small "policy" item is read (no env state); nothing is compiled.
+    Only the small "policy" item (or a compact checkpoint's parameters) is read, no env state;
+    nothing is compiled.
     """
     ckpt_dir, path_step = _find_checkpoint_dir(Path(path))
     step = step if step is not None else path_step
@@ -487,6 +680,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise SystemExit(2) from None
     if cfg.run.distributed:
         initialize_distributed()
+    from lf2wb_jax.jax_setup import enable_compilation_cache
+
+    enable_compilation_cache()
     try:
         run_dir = train(cfg, preset=preset)
     except (ValueError, FileNotFoundError, FileExistsError, ckpt.ConfigMismatchError) as err:
@@ -497,5 +693,4 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise SystemExit(1) from None
     except KeyboardInterrupt:
         raise SystemExit(130) from None
-    if is_main_process():
-        print(f"run directory: {run_dir}")
+    del run_dir  # train() printed it at the start and its outputs at the end

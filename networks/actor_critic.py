@@ -4,7 +4,8 @@ proprioception, a training-only critic on the privileged state.
     ac = ActorCritic(ActorCriticConfig())
     params = ac.init(rng, obs_example)                    # {"actor": ..., "critic": ...}
     mean, log_std = ac.actor(params, out.map, out.base_vel, obs["proprio"])
-    value = ac.critic(params, priv["map"], priv["base_vel"], obs["proprio"], priv["params"])
+    value = ac.critic(params, priv["map"], priv["base_vel"], obs["proprio"], priv["params"],
+                      critic_extras(priv))
 """
 
 from __future__ import annotations
@@ -22,6 +23,16 @@ Array = jax.Array
 Params = Any
 
 _ACTIVATIONS = {"elu": nn.elu, "tanh": jnp.tanh, "relu": nn.relu, "silu": nn.silu}
+# Privileged leaves the critic reads beside map, velocity and params, in this order when present:
+# foot contact [4] and the episode clock [3] (phase, time to the switch, time left, as fractions),
+# so the value can anticipate the forward -> backward switch and the time-out.
+CRITIC_EXTRA_KEYS: tuple[str, ...] = ("foot_contact", "episode_clock")
+
+
+def critic_extras(privileged: Mapping[str, Any]) -> Array | None:
+    """The extra critic inputs [.., E] present in `privileged` (see CRITIC_EXTRA_KEYS), or None."""
+    parts = [privileged[k] for k in CRITIC_EXTRA_KEYS if k in privileged]
+    return jnp.concatenate(parts, axis=-1) if parts else None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,9 +113,17 @@ class Critic(nn.Module):
     cfg: ActorCriticConfig
 
     @nn.compact
-    def __call__(self, map_true: Array, base_vel: Array, proprio: Array, params: Array) -> Array:
+    def __call__(
+        self,
+        map_true: Array,
+        base_vel: Array,
+        proprio: Array,
+        params: Array,
+        extra: Array | None = None,
+    ) -> Array:
         c = self.cfg
-        x = _flat_inputs(map_true, base_vel, proprio, params)
+        rest = (base_vel, proprio, params) if extra is None else (base_vel, proprio, params, extra)
+        x = _flat_inputs(map_true, *rest)
         return _MLP(c.critic_hidden, 1, c.activation, 1.0, name="mlp")(x)[..., 0]
 
 
@@ -124,7 +143,12 @@ class ActorCritic:
             ra, priv["map"], priv["base_vel"], obs_example["proprio"]
         )
         critic = jax.jit(self.critic_module.init)(
-            rc, priv["map"], priv["base_vel"], obs_example["proprio"], priv["params"]
+            rc,
+            priv["map"],
+            priv["base_vel"],
+            obs_example["proprio"],
+            priv["params"],
+            critic_extras(priv),
         )
         return {"actor": actor, "critic": critic}
 
@@ -135,10 +159,19 @@ class ActorCritic:
         return self.actor_module.apply(params["actor"], map_hat, vel_hat, proprio)
 
     def critic(
-        self, params: Params, map_true: Array, base_vel: Array, proprio: Array, params_vec: Array
+        self,
+        params: Params,
+        map_true: Array,
+        base_vel: Array,
+        proprio: Array,
+        params_vec: Array,
+        extra: Array | None = None,
     ) -> Array:
-        """Privileged map [.., H_m, W_m], base_vel [.., 3], proprio [.., D_o], params [.., P] -> value [..]."""
-        return self.critic_module.apply(params["critic"], map_true, base_vel, proprio, params_vec)
+        """Privileged map [.., H_m, W_m], base_vel [.., 3], proprio [.., D_o], params [.., P],
+        extras [.., E] (`critic_extras`, optional) -> value [..]."""
+        return self.critic_module.apply(
+            params["critic"], map_true, base_vel, proprio, params_vec, extra
+        )
 
 
 def gaussian_log_prob(mean: Array, log_std: Array, action: Array) -> Array:

@@ -219,7 +219,14 @@ class FakeActorCritic:
                 k1, self._flat(priv["map"], priv["base_vel"], obs["proprio"])
             ),
             "critic": self.critic_net.init(
-                k2, self._flat(priv["map"], priv["base_vel"], obs["proprio"], priv["params"])
+                k2,
+                self._flat(
+                    priv["map"],
+                    priv["base_vel"],
+                    obs["proprio"],
+                    priv["params"],
+                    priv["foot_contact"],  # the critic extras (networks.actor_critic)
+                ),
             ),
             "log_std": jnp.full((ACTION_DIM,), -0.5),
         }
@@ -228,8 +235,9 @@ class FakeActorCritic:
         mean = self.actor_net.apply(params["actor"], self._flat(map_hat, vel_hat, proprio))
         return mean, params["log_std"]
 
-    def critic(self, params: Any, priv_map, base_vel, proprio, params_vec) -> jax.Array:
-        x = self._flat(priv_map, base_vel, proprio, params_vec)
+    def critic(self, params: Any, priv_map, base_vel, proprio, params_vec, extra=None) -> jax.Array:
+        parts = (priv_map, base_vel, proprio, params_vec) + (() if extra is None else (extra,))
+        x = self._flat(*parts)
         return self.critic_net.apply(params["critic"], x)[..., 0]
 
 

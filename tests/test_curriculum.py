@@ -23,17 +23,18 @@ def _state(levels):
 
 
 def test_promote_demote_stay():
-    # env: 0 solved, 1 solved but fell, 2 forward only, 3 little, 4 not done, 5 little at level 0,
-    #      6 backward short of the threshold, 7 more than commanded
+    # env: 0 solved, 1 solved but terminated, 2 forward only (demoted: the weaker phase decides),
+    #      3 little, 4 not done, 5 little at level 0, 6 backward short of the threshold,
+    #      7 more than commanded
     state = _state([2, 2, 2, 2, 2, 0, 2, 2])
     done = jnp.array([1, 1, 1, 1, 0, 1, 1, 1], bool)
     fwd = jnp.array([0.9, 0.9, 1.0, 0.2, 0.0, 0.1, 0.9, 1.5])
     bwd = jnp.array([0.85, 0.9, 0.0, 0.3, 0.0, 0.0, 0.7, 1.2])
-    fell = jnp.array([0, 1, 1, 1, 0, 1, 0, 0], bool)
-    new = update(state, done, fwd, bwd, jax.random.key(0), CFG, NUM_LEVELS, fell)
-    np.testing.assert_array_equal(np.asarray(new.level), [3, 2, 2, 1, 2, 0, 2, 3])
+    terminated = jnp.array([0, 1, 1, 1, 0, 1, 0, 0], bool)
+    new = update(state, done, fwd, bwd, jax.random.key(0), CFG, NUM_LEVELS, terminated)
+    np.testing.assert_array_equal(np.asarray(new.level), [3, 2, 1, 1, 2, 0, 2, 3])
     np.testing.assert_array_equal(np.asarray(new.terrain_type), np.asarray(state.terrain_type))
-    # Without the fall flag, progress alone decides.
+    # Without the termination flag, progress alone decides.
     new = update(state, done, fwd, bwd, jax.random.key(0), CFG, NUM_LEVELS, None)
     assert int(new.level[1]) == 3
 

@@ -167,17 +167,61 @@ def test_normaliser_chunked_updates_equal_numpy_moments():
     np.testing.assert_allclose(np.std(y, 0), 1.0, rtol=1e-3)
 
 
+def _members(key, num_envs, nmb, first_block=0):
+    """Env indices [nmb, num_envs / nmb] of each minibatch for one epoch key."""
+    slots = ppo.minibatch_slots(key, num_envs // nmb, nmb, first_block)
+    x = jnp.arange(num_envs)[None]  # [T = 1, B]
+    return np.stack([np.asarray(ppo._minibatch(x, slots[m], nmb, True))[:, 0] for m in range(nmb)])
+
+
 def test_minibatches_partition_environments_whole_windows():
     T, B, nmb = 3, 8, 2
     x = jnp.arange(T * B).reshape(T, B)  # x[t, b] = t * B + b
-    seen = []
-    for j in range(nmb):
-        mb = ppo._minibatch(x, jnp.asarray(j), nmb, time_major=True)  # [B/nmb, T]
-        envs = np.asarray(mb[:, 0])
-        np.testing.assert_array_equal(envs % nmb, j)
-        np.testing.assert_array_equal(mb, envs[:, None] + B * np.arange(T)[None])  # time in order
-        seen += list(envs)
-    assert sorted(seen) == list(range(B))
+    for seed in range(4):
+        slots = ppo.minibatch_slots(jax.random.key(seed), B // nmb, nmb)
+        seen = []
+        for j in range(nmb):
+            mb = ppo._minibatch(x, slots[j], nmb, time_major=True)  # [B/nmb, T]
+            envs = np.asarray(mb[:, 0])
+            np.testing.assert_array_equal(envs // nmb, np.arange(B // nmb))  # one env per block
+            np.testing.assert_array_equal(mb, envs[:, None] + B * np.arange(T)[None])  # time order
+            flat = ppo._minibatch(jnp.arange(B), slots[j], nmb, time_major=False)
+            np.testing.assert_array_equal(flat, envs)  # batch-major leaves pick the same envs
+            seen += list(envs)
+        assert sorted(seen) == list(range(B))
+
+
+def test_minibatches_mix_terrain_types_and_reshuffle():
+    # Env i has terrain type i mod 6 (envs/curriculum.py); the old rule (env i in minibatch
+    # i mod M) gave each minibatch only three of the six types for every even M.
+    num_types = 6
+    for n, nmb in ((4096, 64), (4096, 4), (48, 4)):
+        members = _members(jax.random.key(0), n, nmb)
+        old = np.arange(n).reshape(n // nmb, nmb).T  # old rule: minibatch m = {i : i % nmb == m}
+        assert max(len(set(row % num_types)) for row in old) == 3
+        if n // nmb >= 60:  # enough blocks that every type is (overwhelmingly likely) drawn
+            assert all(len(set(row % num_types)) == num_types for row in members)
+    # Over epochs every env meets every minibatch and the types are spread evenly in each one.
+    counts = np.zeros((4, num_types))
+    partners = set()
+    for e in range(300):
+        members = _members(jax.random.key(e), 48, 4)
+        for m in range(4):
+            counts[m] += np.bincount(members[m] % num_types, minlength=num_types)
+        partners.add(tuple(sorted(members[0])))
+    share = counts / counts.sum(1, keepdims=True)
+    np.testing.assert_allclose(share, 1 / num_types, atol=0.03)
+    assert len(partners) > 250  # the minibatches are drawn afresh each epoch
+
+
+def test_minibatch_assignment_is_device_count_independent():
+    # Two devices, each with half the blocks, assign exactly the envs one device assigns.
+    key, n, nmb = jax.random.key(3), 64, 4
+    whole = _members(key, n, nmb)
+    half = n // 2
+    first = _members(key, half, nmb, first_block=0)
+    second = _members(key, half, nmb, first_block=half // nmb) + half
+    np.testing.assert_array_equal(np.concatenate([first, second], axis=1), whole)
 
 
 @pytest.mark.parametrize(

@@ -115,6 +115,8 @@ def test_cli_overrides_by_dotted_name_and_round_trip():
             "3e-4",
             "--env.command.t-forward",
             "1.5",
+            "--run-dir",
+            "runs/x",
             "--resume",
         ]
     )
@@ -194,3 +196,154 @@ def test_real_tiny_trainer_runs_and_loads(tiny_trainer, tmp_path):
     est_state = policy.estimator.initial_state(2)
     est_state, action, out = jax.jit(policy.act)(est_state, obs, np.ones(2, bool))
     assert action.shape == (2, cfg.policy.num_actions) and np.all(np.isfinite(action))
+
+
+# ----------------------------------------------------------------------------------------------
+# Training across machines: the time budget, compact checkpoints, warm starts
+# ----------------------------------------------------------------------------------------------
+
+_RESUME_COMPACT = textwrap.dedent(
+    """
+    import sys
+    from lf2wb_jax import ppo
+    from lf2wb_jax.config import apply_overrides
+    from lf2wb_jax.jax_setup import enable_compilation_cache
+    from lf2wb_jax.train import build_trainer, train
+    from tests.fixtures_train import fake_train_config, make_fake
+    enable_compilation_cache()
+    cfg = apply_overrides(fake_train_config(sys.argv[1]), {"run.resume": True})
+    env, est, ac = make_fake(cfg.ppo.num_envs)
+    train(cfg, trainer=build_trainer(cfg, env=env, local_env=env, nets=ppo.Networks(est, ac)))
+    """
+)
+
+
+def _compact(run_dir, step):
+    from lf2wb_jax.train import COMPACT_DIR
+
+    return ckpt._restore_item(Path(run_dir) / COMPACT_DIR, step, ckpt.COMPACT_ITEM)[0]
+
+
+def _adam_counts(tree):
+    leaves = jax.tree_util.tree_leaves_with_path(tree["opt_state"])
+    return [int(x) for p, x in leaves if "count" in jax.tree_util.keystr(p)]
+
+
+def test_time_budget_stops_after_the_crossing_iteration_and_checkpoints(fake_trainer, tmp_path):
+    from lf2wb_jax.train import COMPACT_DIR
+
+    cfg = fake_train_config(
+        tmp_path / "budget", **{"run.iterations": 50, "run.checkpoint_every": 20}
+    )
+    run_dir = train(C.apply_overrides(cfg, {"run.time_budget_min": 1e-9}), trainer=fake_trainer)
+    assert [r["iteration"] for r in read_metrics(run_dir)] == [1]
+    assert ckpt.latest_step(run_dir / CHECKPOINT_DIR) == 1
+    assert ckpt.latest_step(run_dir / COMPACT_DIR) == 1
+    with pytest.raises(ValueError, match="time_budget_min"):
+        C.make_config("tiny", overrides={"run.time_budget_min": 0.0})
+
+
+def test_compact_checkpoint_resumes_in_a_fresh_process(fake_trainer, tmp_path):
+    """Only the compact checkpoint crosses to the "new machine" (a subprocess); the run goes on
+    with its iteration count, optimiser (Adam's step counts) and learning rate."""
+    import shutil
+
+    cfg = fake_train_config(tmp_path / "c")  # 4 iterations, checkpoints every 2
+    train(cfg, trainer=fake_trainer, stop_after=2)
+    at2 = _compact(tmp_path / "c", 2)
+    assert int(at2["iteration"]) == 2
+    steps_per_update = cfg.ppo.num_epochs * cfg.ppo.num_minibatches
+    assert _adam_counts(at2) == [2 * steps_per_update] * 2  # estimator and actor-critic
+    shutil.rmtree(tmp_path / "c" / CHECKPOINT_DIR)  # the full TrainState stays behind
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run(
+        [sys.executable, "-c", _RESUME_COMPACT, str(tmp_path / "c")],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "compact checkpoint" in out.stdout and "not bit-exact" in out.stdout
+    rows = read_metrics(tmp_path / "c")
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
+    at4 = _compact(tmp_path / "c", 4)
+    assert int(at4["iteration"]) == 4
+    assert _adam_counts(at4) == [4 * steps_per_update] * 2  # the optimiser went on, not afresh
+    # The adaptive learning rate continued from the checkpoint's (its first value after resume
+    # is the saved one moved by at most one factor 1.5 per gradient step).
+    lr2, lr3 = float(at2["learning_rate"]), rows[2]["ppo/learning_rate"]
+    assert lr2 / 1.5**steps_per_update <= lr3 <= lr2 * 1.5**steps_per_update
+
+
+def test_init_from_warm_starts_a_run_with_another_env_config(fake_trainer, tmp_path):
+    from lf2wb_jax import ppo
+    from lf2wb_jax.train import build_trainer, load_policy, warm_start
+    from tests.fixtures_train import make_fake
+
+    source = train(fake_train_config(tmp_path / "a", **{"run.iterations": 2}), trainer=fake_trainer)
+    trained = load_policy(source)
+    staged = fake_train_config(
+        tmp_path / "b",
+        **{"run.iterations": 1, "env.command.t_forward": 1.5, "run.init_from": str(source)},
+    )
+    env, est, ac = make_fake(staged.ppo.num_envs)
+    trainer = build_trainer(staged, env=env, local_env=env, nets=ppo.Networks(est, ac))
+    start = warm_start(trainer.init(jax.random.PRNGKey(0)), source)
+    for x, y in zip(jax.tree.leaves(start.params), jax.tree.leaves(trained.params), strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(start.normaliser.count, trained.normaliser.count)
+    run_dir = train(staged, trainer=trainer)
+    assert [r["iteration"] for r in read_metrics(run_dir)] == [1]
+    steps_per_update = staged.ppo.num_epochs * staged.ppo.num_minibatches
+    assert _adam_counts(_compact(run_dir, 1)) == [steps_per_update] * 2  # a fresh optimiser
+    # Networks of another shape are refused, naming the parameter.
+    state = trainer.init(jax.random.PRNGKey(0))
+    params = jax.tree.map(lambda x: x, state.params)
+    params["actor_critic"]["log_std"] = np.zeros(7, np.float32)
+    with pytest.raises(ValueError, match=r"log_std.*shape"):
+        warm_start(state._replace(params=params), source)
+    with pytest.raises(FileNotFoundError, match="init-from"):
+        train(fake_train_config(tmp_path / "x", **{"run.init_from": str(tmp_path / "nope")}))
+
+
+def test_resume_needs_a_run_dir():
+    with pytest.raises(ValueError, match="--resume needs --run-dir"):
+        C.parse_args(["--preset", "tiny", "--resume"])
+    cfg, _ = C.parse_args(["--preset", "tiny", "--time-budget-min", "8", "--init-from", "runs/a"])
+    assert cfg.run.time_budget_min == 8.0 and cfg.run.init_from == "runs/a"
+
+
+@pytest.mark.slow
+def test_compact_restore_restarts_envs_on_their_saved_lanes(tiny_trainer, tmp_path):
+    """The real tiny env: a compact checkpoint's curriculum lanes come back as the envs' lanes,
+    each env standing at its lane's start; parameters and counters are the saved ones."""
+    from envs.terrain import lane_start
+    from lf2wb_jax.train import COMPACT_DIR, ResumePoint, _restore_compact, compact_tree
+
+    cfg = tiny_trainer.cfg
+    key = jax.random.PRNGKey(0)
+    state = tiny_trainer.init(key)
+    n, terrain = cfg.ppo.num_envs, cfg.env.terrain
+    levels = np.arange(n, dtype=np.int32) % terrain.num_levels
+    types = (np.arange(n, dtype=np.int32) + 1) % terrain.num_types
+    tree = compact_tree(state._replace(iteration=np.int32(7)))
+    tree["curriculum"] = {"level": levels, "terrain_type": types}
+    manager = ckpt.open_manager(tmp_path / COMPACT_DIR)
+    ckpt.save_compact(manager, 7, tree, C.to_dict(cfg))
+    manager.wait_until_finished()
+    manager.close()
+    point = ResumePoint(tmp_path / COMPACT_DIR, 7, True)
+    restored, step = _restore_compact(tiny_trainer, cfg, key, point)
+    assert step == 7 and int(restored.iteration) == 7
+    info = restored.env_state.info
+    np.testing.assert_array_equal(info["curriculum"]["level"], levels)
+    np.testing.assert_array_equal(info["curriculum"]["terrain_type"], types)
+    starts = np.stack(
+        [np.asarray(lane_start(terrain, lv, ty)) for lv, ty in zip(levels, types, strict=True)]
+    )
+    np.testing.assert_allclose(info["start"], starts, atol=1e-6)
+    for x, y in zip(jax.tree.leaves(restored.params), jax.tree.leaves(state.params), strict=True):
+        np.testing.assert_array_equal(x, y)

@@ -1,0 +1,115 @@
+"""Reward and command design: a standing, tracking robot earns a positive step reward even with
+the initial exploration noise; dying never pays; the backward command stays on seen terrain."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import constants as C
+from envs import rewards
+from envs.lite3 import CommandConfig, sample_speeds
+
+DT = 0.02
+
+
+def _inputs(action_noise: float = 1.0, terminated: bool = False, seed: int = 0, **kw):
+    """A Lite3 standing at its nominal height on flat ground, tracking `command` exactly, whose
+    actions are independent draws of the initial policy's noise (std `action_noise` per joint)."""
+    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+    command = jnp.array([0.5, 0.0, 0.0])
+    q0 = jnp.asarray(C.DEFAULT_POSE, jnp.float32)
+    base = dict(
+        command=command,
+        base_lin_vel=command,
+        base_ang_vel=jnp.zeros(3),
+        gravity=jnp.array([0.0, 0.0, -1.0]),
+        base_height=jnp.float32(C.STANDING_BASE_HEIGHT),
+        body_collisions=jnp.float32(0.0),
+        foot_stumble=jnp.zeros(4, bool),
+        first_contact=jnp.zeros(4, bool),
+        feet_air_time=jnp.zeros(4),
+        action=action_noise * jax.random.normal(k1, (12,)),
+        last_action=action_noise * jax.random.normal(k2, (12,)),
+        torques=jnp.full(12, 5.0),  # N m: holding the stance
+        dq=jnp.zeros(12),
+        last_dq=jnp.zeros(12),
+        q=q0,
+        q_low=q0 - 1.0,
+        q_high=q0 + 1.0,
+        terminated=jnp.asarray(terminated),
+        dt=DT,
+    )
+    base.update(kw)
+    return rewards.RewardInputs(**base)
+
+
+def test_standing_tracking_robot_earns_a_positive_step_reward():
+    cfg = rewards.RewardConfig()
+    unclipped = dataclasses.replace(cfg, only_positive_rewards=False)
+    totals = [float(rewards.compute_reward(_inputs(seed=s), unclipped)[0]) for s in range(64)]
+    # Even unclipped, with std-1 exploration noise on every joint, tracking pays more than the
+    # noise costs (at the old action_rate = -0.1 the mean was negative: dying early paid).
+    assert np.mean(totals) > 0.01 and np.min(totals) > 0.0, (np.mean(totals), np.min(totals))
+    old = dataclasses.replace(unclipped, action_rate=-0.1)
+    assert np.mean([float(rewards.compute_reward(_inputs(seed=s), old)[0]) for s in range(64)]) < 0
+
+
+def test_alive_steps_never_score_below_zero_and_termination_always_costs():
+    cfg = rewards.RewardConfig()
+    # A robot failing every term (no tracking, tilted, colliding, jerky) still scores >= 0 alive...
+    bad = dict(
+        base_lin_vel=jnp.array([-1.0, 1.0, 1.0]),
+        base_ang_vel=jnp.array([2.0, 2.0, 2.0]),
+        gravity=jnp.array([0.7, 0.0, -0.7]),
+        body_collisions=jnp.float32(3.0),
+        action_noise=3.0,
+    )
+    alive, terms = rewards.compute_reward(_inputs(**bad), cfg)
+    assert float(alive) == 0.0 and sum(float(v) for v in terms.values()) < 0.0
+    # ...and the termination penalty comes after the clip, so terminating is strictly worse.
+    dead, terms = rewards.compute_reward(_inputs(terminated=True, **bad), cfg)
+    np.testing.assert_allclose(float(dead), cfg.termination * DT, rtol=1e-6)
+    good, _ = rewards.compute_reward(_inputs(), cfg)
+    good_dead, _ = rewards.compute_reward(_inputs(terminated=True), cfg)
+    np.testing.assert_allclose(float(good_dead), float(good) + cfg.termination * DT, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        CommandConfig(),
+        CommandConfig(forward_speed=(0.1, 0.4), backward_speed=(0.3, 0.8)),
+        CommandConfig(t_forward=20.0, t_backward=10.0),
+        CommandConfig(t_forward=10.0, t_backward=20.0),
+        CommandConfig(t_forward=1.0, t_backward=1.0),
+    ],
+)
+def test_backward_distance_never_exceeds_the_forward_one(command):
+    keys = jax.random.split(jax.random.PRNGKey(1), 2 * 20_000).reshape(20_000, 2, 2)
+    speeds = np.asarray(jax.vmap(lambda k: sample_speeds(k[0], k[1], command))(keys))
+    v_f, v_b = speeds[:, 0], speeds[:, 1]
+    assert np.all(v_b * command.t_backward <= v_f * command.t_forward * (1 + 1e-6))
+    assert v_f.min() >= command.forward_speed[0] and v_f.max() <= command.forward_speed[1]
+    assert v_b.max() <= command.backward_speed[1] + 1e-6 and v_b.min() > 0.0
+    # The cap only bites where it must: otherwise v_b spans its configured range.
+    free = v_f * command.t_forward / command.t_backward >= command.backward_speed[1]
+    if free.sum() > 1000:
+        lo, hi = command.backward_speed
+        assert v_b[free].min() < lo + 0.05 * (hi - lo) and v_b[free].max() > hi - 0.05 * (hi - lo)
+    # Drawn independently (the old rule), the backward distance often exceeded the forward one.
+    independent = CommandConfig(**{**dataclasses.asdict(command), "backward_within_forward": False})
+    old = np.asarray(jax.vmap(lambda k: sample_speeds(k[0], k[1], independent))(keys))
+    if command == CommandConfig():
+        assert np.mean(old[:, 1] > old[:, 0]) > 0.25
+
+
+def test_env_resets_draw_capped_backward_commands(tiny_env_batch):
+    state = tiny_env_batch.reset(jax.random.PRNGKey(7))
+    cmd = tiny_env_batch.env.cfg.command
+    speeds = np.asarray(state.info["speeds"])
+    assert np.all(speeds[:, 1] * cmd.t_backward <= speeds[:, 0] * cmd.t_forward * (1 + 1e-6))
