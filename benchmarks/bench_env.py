@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,9 @@ from envs.lite3 import Lite3Env
 from envs.terrain import lane_start
 from envs.wrappers import wrap_for_training
 from lf2wb_jax.jax_setup import enable_compilation_cache
+
+if TYPE_CHECKING:
+    from brax.envs.base import State
 
 
 def _time(fn, carry, repeats: int) -> tuple[float, float]:
@@ -66,10 +70,22 @@ def bench_bare(env: Lite3Env, batch: int, steps: int, repeats: int) -> tuple[flo
     return batch * steps / best, first
 
 
-def bench_full(env: Lite3Env, batch: int, steps: int, repeats: int) -> tuple[float, float]:
-    """Steps/s and compile s of the full training env for `batch` envs (random actions)."""
-    train_env = wrap_for_training(env, batch)
-    state = jax.jit(train_env.reset)(jax.random.PRNGKey(0))
+def bench_full(
+    env: Lite3Env,
+    batch: int,
+    steps: int,
+    repeats: int,
+    reset_capacity: int | None = None,
+    state: State | None = None,
+) -> tuple[float, float]:
+    """Steps/s and compile s of the full training env for `batch` envs (random actions).
+
+    `reset_capacity`: the auto-reset's R (None: its default; `batch`: the full-reset path).
+    `state`: the batch State[batch] to start from (default: a fresh reset).
+    """
+    train_env = wrap_for_training(env, batch, reset_capacity)
+    if state is None:
+        state = jax.jit(train_env.reset)(jax.random.PRNGKey(0))
 
     def body(carry: tuple, _: None) -> tuple[tuple, None]:
         s, key = carry

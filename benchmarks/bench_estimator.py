@@ -1,15 +1,23 @@
 """Estimator benchmarks: (a) CPU batch-1 latency of estimator + actor per control step, as the robot
 runs it, at steps 1, 100, 1000 and 3000 of an episode; (b) accelerator fwd+bwd of the estimator
-over a training window (time, memory) per backbone, and Transformer-XL's memory over horizons.
+over a training window (time, memory) per backbone, and over memory horizons 80-640 steps.
 
     python benchmarks/bench_estimator.py --size tiny --out /tmp/est.md           # CPU check, < 1 min
     python benchmarks/bench_estimator.py --size full --part cpu --out cpu.md      # paper sizes, 1 core
     python benchmarks/bench_estimator.py --size full --part train --out train.md  # on the GPU
 
 The CPU part pins the process to one core (sched_setaffinity) and XLA to one thread
-(--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1) before JAX starts. Memory in
-the training part is XLA's buffer assignment for the compiled step (arguments + outputs + temporaries:
-what the step needs, independent of what else the process holds); OOM rows say so.
+(--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1) before JAX starts.
+
+The training part times value-and-gradient of the estimator loss over a [envs, K] window with a
+carried state, with the depth in the trainer's layout (each 10 Hz frame stored once, the CNN run
+once per frame: `--frames dedup`; `--frames plain` gives every step its own copy). Memory is XLA's
+buffer assignment for the compiled step (arguments + outputs + temporaries: what the step needs,
+independent of what else the process holds); where the device reports it, the process's peak
+(monotone over the run) is printed beside it; OOM rows say so. The horizon sweep sets
+Transformer-XL's memory W to each horizon (its KV cache, and the attention over it, grow with W);
+the recurrent backbones carry a constant state and have no horizon parameter, so their one
+measurement holds for every horizon.
 """
 
 from __future__ import annotations
@@ -33,7 +41,10 @@ SIZES = {
     "full": {
         "steps": (1, 100, 1000, 3000),
         "reps": 500,
-        "envs": 4096,
+        # A quarter of the paper's 4096 envs: XLA's buffer assignment for the fwd+bwd of all
+        # 4096 envs x 320 steps is 76 GB (DeltaNet) to 311 GB (Transformer-XL W = 640) on a CPU
+        # compile, beyond one 80 GB card (the trainer replays 64-env minibatches).
+        "envs": 1024,
         "window": 320,
         "horizons": (80, 160, 240, 320, 640),
         "long_window": 3000,
@@ -49,6 +60,10 @@ def _parse() -> argparse.Namespace:
         "--backbones", default="deltanet,gated_deltanet,linear_attention,lstm,transformer_xl"
     )
     p.add_argument("--envs", type=int, default=None, help="override the training batch")
+    p.add_argument(
+        "--horizons", default=None, help="comma list of Transformer-XL memory steps (80,...,640)"
+    )
+    p.add_argument("--frames", choices=("dedup", "plain"), default="dedup")
     p.add_argument("--out", default=None, help="also write the Markdown tables to this file")
     p.add_argument("--table-only", action="store_true", help=argparse.SUPPRESS)
     return p.parse_args()
@@ -71,7 +86,14 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from networks.actor_critic import ActorCritic, ActorCriticConfig  # noqa: E402
 from networks.actor_critic import tiny_config as tiny_ac  # noqa: E402
-from networks.estimator import Estimator, EstimatorConfig, estimator_loss, example_obs  # noqa: E402
+from networks.estimator import (  # noqa: E402
+    FRAME_BLANK,
+    FRAME_INDEX,
+    Estimator,
+    EstimatorConfig,
+    estimator_loss,
+    example_obs,
+)
 from networks.estimator import tiny_config as tiny_est  # noqa: E402
 
 DEPTH = {"tiny": (12, 16), "full": (48, 64)}
@@ -195,14 +217,33 @@ def cpu_latency(size: str, kinds: list[str]) -> str:
 # ----------------------------------------------------------------------------------------------
 
 
-def _train_step_stats(size: str, kind: str, envs: int, window: int, **overrides) -> dict:
+def _train_obs(key: jax.Array, envs: int, window: int, size: str, map_shape, frames: str) -> dict:
+    """A random training window [envs, K, ...]; with `frames="dedup"` the depth is stored once per
+    camera refresh (every 5th step), as the trainer's window holds it."""
+    obs = _random_obs(key, (envs, window), size, map_shape)
+    if frames == "plain":
+        return obs
+    every = 5
+    n_frames = -(-window // every)
+    obs["depth"] = obs["depth"][:, ::every][:, :n_frames]
+    obs[FRAME_INDEX] = jnp.broadcast_to(
+        jnp.arange(window, dtype=jnp.int32) // every, (envs, window)
+    )
+    obs[FRAME_BLANK] = jnp.zeros((envs, window), bool)
+    return obs
+
+
+def _train_step_stats(
+    size: str, kind: str, envs: int, window: int, frames: str = "dedup", **overrides
+) -> dict:
     print(f"[train] {kind} {overrides or ''}", file=sys.stderr, flush=True)
+    t_start = time.perf_counter()
     est_cfg, _ = _configs(size, kind, **overrides)
     est = Estimator(est_cfg)
     obs1 = example_obs(1, DEPTH[size], PROPRIO, est_cfg.map_shape)
     params = est.init(jax.random.key(0, impl="rbg"), obs1)
     state = jax.tree.map(lambda x: jnp.zeros((envs, *x.shape[1:]), x.dtype), est.initial_state(1))
-    make_obs = _jit(size, lambda k: _random_obs(k, (envs, window), size, est_cfg.map_shape))
+    make_obs = _jit(size, lambda k: _train_obs(k, envs, window, size, est_cfg.map_shape, frames))
     obs = make_obs(jax.random.key(1))
     resets = jnp.zeros((envs, window), bool).at[:, 0].set(True)
 
@@ -211,30 +252,44 @@ def _train_step_stats(size: str, kind: str, envs: int, window: int, **overrides)
         return estimator_loss(out, obs["privileged"])[0]
 
     grad = _jit(size, jax.value_and_grad(loss))
+    t0 = time.perf_counter()
     compiled = grad.lower(params, state, obs, resets).compile()
+    compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     need = None
     if mem is not None:
         need = mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes
-    jax.block_until_ready(compiled(params, state, obs, resets))
     times = []
-    for _ in range(5 if size == "full" else 3):
-        t0 = time.perf_counter()
+    try:  # an OOM at run time still leaves the compiled program's memory to report
         jax.block_until_ready(compiled(params, state, obs, resets))
-        times.append(time.perf_counter() - t0)
+        for _ in range(5 if size == "full" else 3):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(params, state, obs, resets))
+            times.append(time.perf_counter() - t0)
+    except Exception as e:  # noqa: BLE001
+        if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
+            raise
     del obs
+    stats = jax.devices()[0].memory_stats() or {}
     return {
-        "ms": 1e3 * float(np.median(times)),
+        "ms": 1e3 * float(np.median(times)) if times else None,
         "bytes": need,
+        "peak": stats.get("peak_bytes_in_use"),
         "state": _state_bytes(state) // envs,
+        "compile_s": compile_s,
+        "total_s": time.perf_counter() - t_start,
     }
 
 
 def _fmt(stats: dict | str) -> str:
     if isinstance(stats, str):
-        return f"{stats} | - | -"
-    gb = "n/a" if stats["bytes"] is None else f"{stats['bytes'] / 2**30:.3f}"
-    return f"{stats['ms']:.1f} | {gb} | {stats['state']:,}"
+        return f"{stats} | - | - | - | -"
+    gib = lambda b: "n/a" if b is None else f"{b / 2**30:.3f}"
+    ms = "OOM at run" if stats["ms"] is None else f"{stats['ms']:.1f}"
+    return (
+        f"{ms} | {gib(stats['bytes'])} | {gib(stats['peak'])} | "
+        f"{stats['state']:,} | {stats['compile_s']:.1f}"
+    )
 
 
 def _safe(fn, *a, **kw):
@@ -249,35 +304,68 @@ def _safe(fn, *a, **kw):
         )
 
 
-def train_step(size: str, kinds: list[str], envs: int | None) -> str:
+def train_step(
+    size: str,
+    kinds: list[str],
+    envs: int | None,
+    horizons: tuple[int, ...] | None = None,
+    frames: str = "dedup",
+) -> str:
+    """Markdown tables: fwd+bwd time and memory per backbone, then over Transformer-XL horizons."""
     spec = SIZES[size]
     envs = envs or spec["envs"]
+    horizons = horizons or spec["horizons"]
     k = spec["window"]
     dev = jax.devices()[0]
+    device = (
+        dev.device_kind
+        if dev.device_kind == dev.platform
+        else f"{dev.device_kind} ({dev.platform})"
+    )
+    layout = "each frame once (trainer layout)" if frames == "dedup" else "a frame per step"
+    head = "| ms / window | XLA memory GiB | process peak GiB | state bytes / env | compile s |"
+    rule = "---:|---:|---:|---:|---:|"
     rows = [
-        f"### Estimator fwd+bwd over a {k}-step window, {envs} envs ({dev.device_kind})",
+        f"### Estimator fwd+bwd over a {k}-step window, {envs} envs, depth {layout} ({device})",
         "",
-        "| backbone | ms / step | memory GiB | state bytes / env |",
-        "|---|---:|---:|---:|",
+        "| backbone " + head,
+        "|---|" + rule,
     ]
     results = {}
+    t_all = time.perf_counter()
     for kind in kinds:
-        results[kind] = _safe(_train_step_stats, size, kind, envs, k)
+        results[kind] = _safe(_train_step_stats, size, kind, envs, k, frames)
         rows.append(f"| {kind} | {_fmt(results[kind])} |")
     if "transformer_xl" in kinds:
+        default_w = _configs(size, "transformer_xl")[0].backbone.txl_window
         rows += [
             "",
-            f"### Memory horizon (window {k}, {envs} envs): Transformer-XL memory W = horizon; "
-            "the delta family carries the same constant state whatever the horizon",
+            f"### Memory horizon (window {k}, {envs} envs, {device}): Transformer-XL with memory "
+            "W = horizon",
             "",
-            "| horizon (steps) | backbone | ms / step | memory GiB | state bytes / env |",
-            "|---:|---|---:|---:|---:|",
+            "| horizon (steps) | seconds at 50 Hz " + head,
+            "|---:|---:|" + rule,
         ]
-        for h in spec["horizons"]:
-            stats = _safe(_train_step_stats, size, "transformer_xl", envs, k, txl_window=h)
-            rows.append(f"| {h} | transformer_xl (W={h}) | {_fmt(stats)} |")
-            if "deltanet" in results:
-                rows.append(f"| {h} | deltanet | {_fmt(results['deltanet'])} |")
+        for h in horizons:
+            if h == default_w:
+                stats = results["transformer_xl"]  # the row above: the same program
+            else:
+                stats = _safe(_train_step_stats, size, "transformer_xl", envs, k, frames,
+                              txl_window=h)  # fmt: skip
+            rows.append(f"| {h} | {h * 0.02:g} | {_fmt(stats)} |")
+        flat = [kk for kk in kinds if kk != "transformer_xl"]
+        if flat:
+            rows += [
+                "",
+                f"{', '.join(flat)}: no horizon parameter; the state they carry from window to "
+                "window is the constant size in the first table, so their rows there hold for "
+                "every horizon.",
+            ]
+    total = sum(
+        r["total_s"] for r in results.values() if isinstance(r, dict)
+    )  # (horizon rows excluded)
+    rows += ["", f"Wall time of this part: {time.perf_counter() - t_all:.0f} s "
+             f"(backbone rows {total:.0f} s)."]  # fmt: skip
     return "\n".join(rows)
 
 
@@ -294,7 +382,10 @@ def main(args: argparse.Namespace) -> None:
         cmd += ["--backbones", args.backbones, "--table-only"]
         parts.append(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip())
     if args.part in ("all", "train"):
-        parts.append(train_step(args.size, kinds, args.envs))
+        horizons = None
+        if args.horizons:
+            horizons = tuple(int(h) for h in args.horizons.split(",") if h.strip())
+        parts.append(train_step(args.size, kinds, args.envs, horizons, args.frames))
     if args.table_only:
         parts = parts[1:]
     text = "\n\n".join(parts) + "\n"

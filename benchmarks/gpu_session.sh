@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU figures of docs/benchmarks.md, in three parts that fit one 10-minute call each.
 #   bash benchmarks/gpu_session.sh 1   # trainer throughput (paper preset), operators, env steps/s
-#   bash benchmarks/gpu_session.sh 2   # memory benchmark, estimator training cost
+#   bash benchmarks/gpu_session.sh 2   # issue 17: benchmarks/memory_gpu.sh (memory benchmark, costs, notebooks)
 #   bash benchmarks/gpu_session.sh 3   # depth cast vs physics; operators fp32, TF32, bf16 vs fla; other shapes
 # (The full operator and depth tables: bench_deltanet.py / bench_terrain.py --size full.)
 # Tables, PNGs and one combined log go to $OUT (default ./gpu_out).
@@ -27,10 +27,9 @@ case "${1:-1}" in
   step env 140 python benchmarks/bench_env.py --size full --batches 4096 --out "$OUT/bench_env.md"
   ;;
 2)
-  step memory_bench 250 python -m lf2wb_jax.memory_bench --size full --updates 300 \
-    --out-dir /tmp/memory_bench --out "$OUT/memory_bench.md"
-  cp /tmp/memory_bench/memory_bench.csv /tmp/memory_bench/memory_bench_rmse.png "$OUT/" 2>/dev/null
-  step estimator 110 python benchmarks/bench_estimator.py --size full --part train --out "$OUT/bench_estimator.md"
+  # Issue 17's runs (memory benchmark with seeds, pauses and recall; estimator cost over
+  # horizons; notebooks 01 and 02) fill one call of their own: see benchmarks/memory_gpu.sh.
+  bash benchmarks/memory_gpu.sh "$OUT" 2>&1 | tail -n 20 | tee -a "$log"
   ;;
 3)
   step terrain 130 python benchmarks/bench_terrain.py --size full --physics --out "$OUT/bench_terrain.md"

@@ -11,12 +11,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+# MJX before Brax (whose env base imports it), through the one module that silences its banner.
+from envs._mjx import mjx
+
+# isort: split
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 from brax.envs.base import Env, State
-from mujoco import mjx
 
 from envs import constants as C
 from envs import randomize, rewards
@@ -63,6 +66,11 @@ class CommandConfig:
     heading_gain: float = 0.5  # yaw-rate command = gain * (held heading - yaw), rad/s per rad
     max_yaw_rate: float = 1.0  # rad/s, clip of the heading controller
     init_yaw: float = 0.1  # rad, initial yaw ~ U(-init_yaw, init_yaw); the held heading is 0
+    # Cap the backward speed at v_f * t_forward / t_backward, so the commanded backward distance
+    # never exceeds the forward one and the robot walks back only over terrain it saw (drawn
+    # independently, a third of the episodes sent it further back than it came, some onto the
+    # neighbouring lane's end that no camera ever saw).
+    backward_within_forward: bool = True
 
     def __post_init__(self) -> None:
         _range("CommandConfig", "forward_speed", self.forward_speed)
@@ -180,6 +188,21 @@ class EnvConfig:
     def forward_steps(self) -> int:
         """Control steps of the forward phase."""
         return int(round(self.command.t_forward / self.control.dt))
+
+
+def sample_speeds(k_forward: jax.Array, k_backward: jax.Array, c: CommandConfig) -> jax.Array:
+    """(forward, backward) speed magnitudes [2] in m/s for one episode.
+
+    v_f ~ U(forward_speed); v_b ~ U(backward_speed) restricted to v_b * t_backward <= v_f *
+    t_forward when `backward_within_forward` (v_b = that cap if it is below the range).
+    """
+    v_f = jax.random.uniform(k_forward, (), minval=c.forward_speed[0], maxval=c.forward_speed[1])
+    lo, hi = jnp.float32(c.backward_speed[0]), jnp.float32(c.backward_speed[1])
+    if c.backward_within_forward and c.t_backward > 0.0:
+        hi = jnp.minimum(hi, v_f * c.t_forward / c.t_backward)
+        lo = jnp.minimum(lo, hi)
+    v_b = jax.random.uniform(k_backward, (), minval=lo, maxval=hi)
+    return jnp.stack([v_f, v_b]).astype(jnp.float32)
 
 
 def _box_lattice(
@@ -343,22 +366,7 @@ class Lite3Env(Env):
         model = self._model(params)
         data = mjx.make_data(model).replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv))
         data = mjx.kinematics(model, data)
-        speeds = jnp.stack(
-            [
-                jax.random.uniform(
-                    keys[3],
-                    (),
-                    minval=cfg.command.forward_speed[0],
-                    maxval=cfg.command.forward_speed[1],
-                ),
-                jax.random.uniform(
-                    keys[4],
-                    (),
-                    minval=cfg.command.backward_speed[0],
-                    maxval=cfg.command.backward_speed[1],
-                ),
-            ]
-        )
+        speeds = sample_speeds(keys[3], keys[4], cfg.command)
         zero4 = jnp.zeros(4)
         feet = data.site_xpos[self._foot_sites]
         foot_contact = feet[:, 2] - C.FOOT_RADIUS - height_at(self.terrain, feet[:, :2]) < 0.01
@@ -661,6 +669,7 @@ class Lite3Env(Env):
             "base_vel": (rot.T @ data.qvel[:3]).astype(jnp.float32),
             "foot_contact": info["foot_contact"].astype(jnp.float32),
             "params": randomize.params_vector(info["params"], self.cfg.control.n_substeps),
+            "episode_clock": self._episode_clock(info["step"]),
         }
         return {
             "proprio": proprio,
@@ -668,6 +677,13 @@ class Lite3Env(Env):
             "depth_age": info["depth_age"],
             "privileged": privileged,
         }
+
+    def _episode_clock(self, step: jax.Array) -> jax.Array:
+        """[phase, time to the switch, time left] [3]: 0/1 and fractions of each phase / episode."""
+        fwd, total = self.cfg.forward_steps, self.cfg.episode_steps
+        to_switch = jnp.clip(fwd - step, 0, None) / max(fwd, 1)
+        left = jnp.clip(total - step, 0, None) / max(total, 1)
+        return jnp.stack([(step >= fwd).astype(jnp.float32), to_switch, left]).astype(jnp.float32)
 
     def _zero_metrics(self) -> dict[str, jax.Array]:
         m = {f"reward/{k}": jnp.float32(0.0) for k in rewards.TERMS}

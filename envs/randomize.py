@@ -7,7 +7,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
+
+from envs._mjx import mjx
 
 # Order of the privileged parameter vector obs["privileged"]["params"].
 PARAM_NAMES: tuple[str, ...] = (

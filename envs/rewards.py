@@ -29,7 +29,11 @@ class RewardConfig:
     ang_vel_xy: float = -0.05
     orientation: float = -1.0
     base_height: float = -1.0
-    collision: float = -10.0
+    # legged_gym's -1. At -10 one touching shank cost 0.2 per step, five times what tracking
+    # earns, so every alive step with a contact clipped to 0; in the first paper-preset run
+    # (docs/training.md) body contact doubled (0.22 -> 0.47 parts per step) while the policy
+    # learned to survive, and collision outweighed tracking ten to one throughout.
+    collision: float = -1.0
     feet_stumble: float = -1.0
     feet_air_time: float = 1.0
     # legged_gym's -0.01: at -0.1 the initial exploration noise (std 1 per joint, so

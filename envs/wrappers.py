@@ -4,18 +4,31 @@ The depth camera runs on a clock shared by the whole batch (`info["clock"]`, nev
 auto-reset), so a 10 Hz tick is one scalar predicate for all envs: `VmapWrapper.step` renders
 every env's frame under one `lax.cond` on tick steps and skips the ray cast entirely otherwise.
 (A per-env predicate under `vmap` would turn the cond into a select and render every step.)
+
+The auto-reset likewise costs what actually resets: `AutoResetWrapper` gathers the done envs
+into a fixed-capacity slot array (`reset_capacity` R, default max(16, N // 16)), builds R fresh
+episodes and scatters them back; a step with more than R done envs takes the full path (a fresh
+episode built for all N, selected per env) under `lax.cond`. Both paths give every reset env
+the same first state: same keys, same curriculum update, same obs/info/qpos/qvel (XLA may round
+derived kinematics such as xipos differently for a batch of R than of N, in the last bit; the
+next physics step recomputes them: tests/test_autoreset.py).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
+# MJX before Brax (whose env base imports it), through the one module that silences its banner.
+import envs._mjx  # noqa: F401
+
+# isort: split
 import jax
 import jax.numpy as jnp
 from brax.envs.base import State, Wrapper
 
 from envs.curriculum import CurriculumState, init_curriculum, update_curriculum
-from envs.lite3 import CAUSE_FALL, Lite3Env
+from envs.lite3 import Lite3Env
 
 
 def _where(done: jax.Array, new: Any, old: Any) -> Any:
@@ -26,6 +39,16 @@ def _where(done: jax.Array, new: Any, old: Any) -> Any:
         return jnp.where(d, n, o)
 
     return jax.tree.map(pick, new, old)
+
+
+def _scatter(index: jax.Array, new: Any, old: Any) -> Any:
+    """`old` [N, ...] with rows `index` [R] replaced by `new` [R, ...]; indices >= N are dropped."""
+    return jax.tree.map(lambda n, o: o.at[index].set(n, mode="drop"), new, old)
+
+
+def default_reset_capacity(batch_size: int) -> int:
+    """Reset slots per step: max(16, N // 16), at most N (at N = 4096: 256, 6% of the batch)."""
+    return min(batch_size, max(16, batch_size // 16))
 
 
 class VmapWrapper(Wrapper):
@@ -42,9 +65,17 @@ class VmapWrapper(Wrapper):
         env = self.env
         k_lane, k_env = jax.random.split(rng)
         lanes = init_curriculum(k_lane, self.batch_size, env.cfg.curriculum, env.cfg.terrain)
+        return self.reset_on_lanes(k_env, lanes.level, lanes.terrain_type)
+
+    def reset_on_lanes(self, rng: jax.Array, level: jax.Array, terrain_type: jax.Array) -> State:
+        """Reset env i on lane (level[i], terrain_type[i]) (int32 [B] each), depth rendered.
+
+        A resumed compact checkpoint restarts its envs this way, on the lanes they had reached.
+        """
+        env = self.env
         clock = jnp.zeros(self.batch_size, jnp.int32)
         return jax.vmap(lambda k, lv, ty, c: env.reset_on_lane(k, lv, ty, c, render=True))(
-            jax.random.split(k_env, self.batch_size), lanes.level, lanes.terrain_type, clock
+            jax.random.split(rng, self.batch_size), level, terrain_type, clock
         )
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -68,11 +99,21 @@ class AutoResetWrapper(Wrapper):
     reward, done, metrics (the finished episode's statistics), info["truncation"],
     info["termination_cause"] and info["final_obs"] (the last obs of the finished episode,
     without depth) describe the step that ended it.
+
+    `reset_capacity` R (default `default_reset_capacity(N)`): fresh episodes built per step. Up
+    to R done envs are gathered, reset and scattered back; more than R take the full path (N
+    fresh episodes, selected per env). R >= N always takes the full path (the old behaviour).
     """
 
-    def __init__(self, env: VmapWrapper) -> None:
+    def __init__(self, env: VmapWrapper, reset_capacity: int | None = None) -> None:
         super().__init__(env)
         self.lite3: Lite3Env = env.env
+        n = env.batch_size
+        if reset_capacity is None:
+            reset_capacity = default_reset_capacity(n)
+        if reset_capacity < 1:
+            raise ValueError(f"reset_capacity must be >= 1, got {reset_capacity}")
+        self.reset_capacity = min(int(reset_capacity), n)
 
     def reset(self, rng: jax.Array) -> State:
         """Reset the batch (lanes from the curriculum's initial distribution)."""
@@ -84,7 +125,8 @@ class AutoResetWrapper(Wrapper):
         done = state.done > 0.5
         return jax.lax.cond(jnp.any(done), self._reset_done, lambda s: s, state)
 
-    def _reset_done(self, state: State) -> State:
+    def _reset_inputs(self, state: State) -> tuple[jax.Array, tuple[jax.Array, ...]]:
+        """done [N] and the per-env reset_on_lane arguments (keys, level, type, clock), each [N]."""
         env, info = self.lite3, state.info
         done = state.done > 0.5
         keys = jax.vmap(lambda k: jax.random.split(k, 2))(info["rng"])
@@ -95,6 +137,8 @@ class AutoResetWrapper(Wrapper):
         frac = jnp.stack([info["forward_progress"], info["backward_progress"]], -1) / jnp.maximum(
             commanded, 1e-6
         )
+        # Over all N (cheap, elementwise): the curriculum's random top-level draw is one
+        # [N]-shaped randint, so each env's lane is the same whichever reset path runs.
         lanes = update_curriculum(
             CurriculumState(info["curriculum"]["level"], info["curriculum"]["terrain_type"]),
             done,
@@ -103,21 +147,58 @@ class AutoResetWrapper(Wrapper):
             k_cur,
             env.cfg.curriculum,
             env.cfg.terrain.num_levels,
-            fell=info["termination_cause"] == CAUSE_FALL,
+            terminated=info["truncation"] < 0.5,
         )
-        fresh = jax.vmap(lambda k, lv, ty, clk: env.reset_on_lane(k, lv, ty, clk, render=False))(
-            keys[:, 1], lanes.level, lanes.terrain_type, info["clock"]
+        return done, (keys[:, 1], lanes.level, lanes.terrain_type, info["clock"])
+
+    def _fresh(self, args: tuple[jax.Array, ...]) -> State:
+        """New episodes (no depth render) for a batch of reset_on_lane arguments [M]."""
+        env = self.lite3
+        return jax.vmap(lambda k, lv, ty, clk: env.reset_on_lane(k, lv, ty, clk, render=False))(
+            *args
         )
-        new_info = _where(done, fresh.info, info)
+
+    def _merge(self, state: State, fresh: State, put: Callable[[Any, Any], Any]) -> State:
+        """`state` with pipeline_state/obs/info from `fresh` where `put(new, old)` puts them."""
+        info = state.info
+        new_info = put(fresh.info, info)
         for key in ("final_obs", "truncation", "termination_cause"):
             new_info[key] = info[key]
         return state.replace(
-            pipeline_state=_where(done, fresh.pipeline_state, state.pipeline_state),
-            obs=_where(done, fresh.obs, state.obs),
+            pipeline_state=put(fresh.pipeline_state, state.pipeline_state),
+            obs=put(fresh.obs, state.obs),
             info=new_info,
         )
 
+    def _reset_all(self, state: State, done: jax.Array, args: tuple[jax.Array, ...]) -> State:
+        """The full path: a fresh episode for every env, kept where done."""
+        return self._merge(state, self._fresh(args), lambda new, old: _where(done, new, old))
 
-def wrap_for_training(env: Lite3Env, num_envs: int) -> AutoResetWrapper:
-    """The training stack: AutoResetWrapper(VmapWrapper(env, num_envs))."""
-    return AutoResetWrapper(VmapWrapper(env, num_envs))
+    def _reset_subset(self, state: State, done: jax.Array, args: tuple[jax.Array, ...]) -> State:
+        """The sparse path (valid for sum(done) <= R): fresh episodes for the done envs only."""
+        n = done.shape[0]
+        # Unused slots point past the batch: gathered clipped (a wasted reset), dropped on scatter.
+        (index,) = jnp.nonzero(done, size=self.reset_capacity, fill_value=n)
+        picked = tuple(jnp.take(a, index, axis=0, mode="clip") for a in args)
+        return self._merge(state, self._fresh(picked), lambda new, old: _scatter(index, new, old))
+
+    def _reset_done(self, state: State) -> State:
+        """Reset the done envs: the sparse path if at most R are done, else the full one."""
+        done, args = self._reset_inputs(state)
+        if self.reset_capacity >= done.shape[0]:
+            return self._reset_all(state, done, args)
+        return jax.lax.cond(
+            jnp.sum(done) <= self.reset_capacity,
+            self._reset_subset,
+            self._reset_all,
+            state,
+            done,
+            args,
+        )
+
+
+def wrap_for_training(
+    env: Lite3Env, num_envs: int, reset_capacity: int | None = None
+) -> AutoResetWrapper:
+    """The training stack: AutoResetWrapper(VmapWrapper(env, num_envs), reset_capacity)."""
+    return AutoResetWrapper(VmapWrapper(env, num_envs), reset_capacity)

@@ -13,13 +13,21 @@ kill mid-save leaves the previous checkpoint as the latest complete one; `latest
 sees finalised checkpoints (Orbax's own bookkeeping, not a glob over directory names).
 Restoring checks the stored config against the current one before any array is read. Arrays are
 restored onto this machine's devices whatever machine wrote them (a GPU checkpoint loads on a CPU).
+
+A finalised checkpoint that cannot be read back (a truncated file, garbage in its metadata) raises
+DamagedCheckpointError, one line naming its step directory, with Orbax's logging held meanwhile:
+for one truncated file it logs every failed array read with its TensorStore spec (tens of
+thousands of lines). The trainer then tries the next older checkpoint (lf2wb_jax/train.py).
 """
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
+import logging
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -51,17 +59,133 @@ RESUMABLE_FIELDS = (
 )
 
 
+CONFIG_FILENAME = "metadata"  # the JSON file inside a checkpoint's config item
+_MAX_REASON = 300  # characters of an underlying error kept in a one-line message
+
+
 class ConfigMismatchError(ValueError):
     """A checkpoint was written by a different configuration than the one restoring it."""
 
 
+class DamagedCheckpointError(ValueError):
+    """A finalised checkpoint could not be read back (a truncated file, garbage metadata)."""
+
+    def __init__(self, message: str, path: Path | None = None) -> None:
+        super().__init__(message)
+        self.path = path  # the step directory, where one checkpoint is meant
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written (a full disk, a read-only run directory)."""
+
+
+class _OrbaxNoise(logging.Filter):
+    """Drops Orbax's own records and asyncio's (Orbax's reads and writes run on asyncio)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        path = record.pathname.replace("\\", "/")
+        return record.name != "asyncio" and "/orbax/" not in path
+
+
+@contextlib.contextmanager
+def quiet_logs() -> Iterator[None]:
+    """Silence Orbax's logging (through absl and asyncio) inside the block.
+
+    Its failures reach the caller as exceptions, which this module and the trainer turn into one
+    line; what it logs besides is a traceback and a TensorStore spec per failed array.
+    """
+    noise = _OrbaxNoise()
+    loggers = [logging.getLogger(name) for name in ("absl", "asyncio")]
+    for logger in loggers:
+        logger.addFilter(noise)
+    try:
+        yield
+    finally:
+        for logger in loggers:
+            logger.removeFilter(noise)
+
+
+def one_line(err: BaseException) -> str:
+    """An exception's root cause as one short line (Orbax wraps TensorStore's error, which
+    names the file, in a generic one whose text is a TensorStore spec dump)."""
+    root = err
+    while root.__cause__ is not None:
+        root = root.__cause__
+    text = " ".join(str(root).split("\n", 1)[0].split())
+    for tail in (" See full TensorStore details", " [tensorstore_spec="):
+        text = text.split(tail, 1)[0]
+    if len(text) > _MAX_REASON:
+        text = text[: _MAX_REASON - 3].rstrip() + "..."
+    return text or type(root).__name__
+
+
+def _damaged(where: Path, item: str, err: BaseException) -> DamagedCheckpointError:
+    """The DamagedCheckpointError for a failed read of `item` in step directory `where`."""
+    root = err
+    while root.__cause__ is not None:
+        root = root.__cause__
+    if isinstance(root, json.JSONDecodeError) and item == CONFIG_ITEM:
+        # Orbax's JSON error names no file: name it, here and in the root cause, which is what
+        # the command lines' one-line summary (lf2wb_jax/cli.py) reads.
+        file = where / item / CONFIG_FILENAME
+        error = DamagedCheckpointError(
+            f"checkpoint {where} is damaged: its config {file} is not valid JSON ({root})", where
+        )
+        error.__cause__ = json.JSONDecodeError(f"{file}: {root.msg}", root.doc, root.pos)
+        return error
+    if isinstance(root, json.JSONDecodeError):
+        return DamagedCheckpointError(
+            f"checkpoint {where} is damaged: a metadata file of {where / item} is not valid "
+            f"JSON ({root})",
+            where,
+        )
+    return DamagedCheckpointError(
+        f"checkpoint {where} is damaged or unreadable: {one_line(err)}", where
+    )
+
+
+def move_aside(step_dir: str | Path) -> Path:
+    """Rename a damaged checkpoint's step directory to `<step>.damaged` (kept for a look; no
+    longer a checkpoint to Orbax, so a resumed run can save that step again)."""
+    step_dir = Path(step_dir)
+    target, n = step_dir.with_name(f"{step_dir.name}.damaged"), 1
+    while target.exists():
+        n += 1
+        target = step_dir.with_name(f"{step_dir.name}.damaged-{n}")
+    step_dir.rename(target)
+    return target
+
+
+@contextlib.contextmanager
+def _reading(directory: str | Path, step: int, item: str) -> Iterator[None]:
+    """Any failure to read `item` of checkpoint `step` as one DamagedCheckpointError line."""
+    with quiet_logs():
+        try:
+            yield
+            return
+        except (ConfigMismatchError, DamagedCheckpointError):
+            raise
+        except Exception as err:  # a finalised checkpoint that fails to read: damaged
+            error = _damaged(Path(directory) / str(step), item, err)
+        # Raised outside the handler, so that no __context__ keeps the failed reads' frames alive;
+        # their leftover asyncio tasks are freed (and logged, unheard) while the logs are held.
+        gc.collect()
+        raise error
+
+
 def open_manager(directory: str | Path, max_to_keep: int | None = 3) -> ocp.CheckpointManager:
     """An Orbax manager over `directory` (created if missing) keeping the newest `max_to_keep`."""
-    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
-    # Handlers named up front (not inferred from the first save) so that a fresh process can read
-    # an item's metadata before restoring it (see `_local_target`).
+    # Step directories made before `save` returns: where one cannot be made (a read-only run
+    # dir) `save` raises at once, where Orbax's background directory creation leaves its
+    # writer threads waiting 5 minutes for it, holding the process open.
+    sync_dirs = ocp.AsyncOptions(create_directories_asynchronously=False)
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=max_to_keep, create=True, async_options=sync_dirs
+    )
+    # Handlers named up front (not inferred from the first save) so that a fresh process can
+    # restore one item alone.
     handlers: dict[str, Any] = {name: ocp.StandardCheckpointHandler() for name in ARRAY_ITEMS}
-    handlers[CONFIG_ITEM] = ocp.JsonCheckpointHandler()
+    handlers[CONFIG_ITEM] = ocp.JsonCheckpointHandler(filename=CONFIG_FILENAME)
     return ocp.CheckpointManager(
         Path(directory).absolute(), options=options, item_handlers=handlers
     )
@@ -126,13 +250,20 @@ def _restore_empty(abstract: Any, restored: Any) -> Any:
 
 def latest_step(directory: str | Path) -> int | None:
     """The step of the newest complete checkpoint in `directory`, or None."""
+    steps = all_steps(directory)
+    return steps[0] if steps else None
+
+
+def all_steps(directory: str | Path) -> list[int]:
+    """The steps of the complete checkpoints in `directory`, newest first."""
     if not Path(directory).exists():
-        return None
-    manager = open_manager(directory, max_to_keep=None)
-    try:
-        return manager.latest_step()
-    finally:
-        manager.close()
+        return []
+    with quiet_logs():  # garbage in a step's _CHECKPOINT_METADATA is logged, not raised
+        manager = open_manager(directory, max_to_keep=None)
+        try:
+            return sorted(manager.all_steps(), reverse=True)
+        finally:
+            manager.close()
 
 
 def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -169,27 +300,32 @@ def _restore_item(
 
     `args` None restores an array item onto this process's first device (`_local_target`).
     """
-    manager = open_manager(directory, max_to_keep=None)
-    try:
-        step = manager.latest_step() if step is None else step
-        if step is None:
-            raise FileNotFoundError(f"no complete checkpoint in {directory}")
-        if args is None:
-            args = ocp.args.StandardRestore(_local_target(manager, step, item, directory))
-        restored = manager.restore(step, args=ocp.args.Composite(**{item: args}))
-        return restored[item], step
-    finally:
-        manager.close()
+    step = latest_step(directory) if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no complete checkpoint in {directory}")
+    with _reading(directory, step, item):
+        manager = open_manager(directory, max_to_keep=None)
+        try:
+            if args is None:
+                args = ocp.args.StandardRestore(_local_target(step, item, directory))
+            restored = manager.restore(step, args=ocp.args.Composite(**{item: args}))
+        finally:
+            manager.close()
+    return restored[item], step
 
 
-def _local_target(manager: ocp.CheckpointManager, step: int, item: str, directory: Any) -> Any:
+def _local_target(step: int, item: str, directory: Any) -> Any:
     """ShapeDtypeStructs of a stored array item on this process's first device.
 
     Orbax refuses a target-less restore on another topology (a GPU checkpoint read on a CPU).
+    Only this item's metadata is read (a damaged state item does not stop a policy load).
     """
-    metadata = manager.item_metadata(step)[item]
-    if metadata is None:
+    if not has_item(directory, step, item):
         raise FileNotFoundError(f"checkpoint {directory} step {step} has no {item!r} item")
+    # Orbax wants absolute paths (a relative run dir, e.g. pretrained/deltanet, is common).
+    metadata = ocp.StandardCheckpointHandler().metadata(
+        (Path(directory) / str(step) / item).absolute()
+    )
     device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     return jax.tree.map(
         lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device), metadata.tree
@@ -204,6 +340,13 @@ def has_item(directory: str | Path, step: int, item: str) -> bool:
 def read_config(directory: str | Path, step: int | None = None) -> tuple[dict[str, Any], int]:
     """The config stored with checkpoint `step` (default: latest complete) and that step."""
     config, step = _restore_item(directory, step, CONFIG_ITEM, ocp.args.JsonRestore())
+    if not isinstance(config, Mapping):
+        where = Path(directory) / str(step)
+        raise DamagedCheckpointError(
+            f"checkpoint {where} is damaged: its config {where / CONFIG_ITEM / CONFIG_FILENAME} "
+            f"holds {type(config).__name__}, not a JSON object",
+            where,
+        )
     return dict(config), step
 
 
@@ -232,21 +375,18 @@ def restore(
     """
     if current_config is not None:
         step = check_config(directory, current_config, step)
-    manager = open_manager(directory, max_to_keep=None)
-    try:
-        step = manager.latest_step() if step is None else step
-        if step is None:
-            raise FileNotFoundError(f"no complete checkpoint in {directory}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
-        restored = manager.restore(
-            step,
-            args=ocp.args.Composite(
-                **{STATE_ITEM: ocp.args.StandardRestore(_fill_empty(abstract))}
-            ),
-        )
-        return _restore_empty(abstract, restored[STATE_ITEM]), step
-    finally:
-        manager.close()
+    step = latest_step(directory) if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no complete checkpoint in {directory}")
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
+    target = ocp.args.Composite(**{STATE_ITEM: ocp.args.StandardRestore(_fill_empty(abstract))})
+    with _reading(directory, step, STATE_ITEM):
+        manager = open_manager(directory, max_to_keep=None)
+        try:
+            restored = manager.restore(step, args=target)
+        finally:
+            manager.close()
+    return _restore_empty(abstract, restored[STATE_ITEM]), step
 
 
 def restore_policy(directory: str | Path, step: int | None = None) -> Any:
@@ -254,11 +394,7 @@ def restore_policy(directory: str | Path, step: int | None = None) -> Any:
 
     From the "policy" item of a full checkpoint, or from the "compact" item of a compact one.
     """
-    manager = open_manager(directory, max_to_keep=None)
-    try:
-        step = manager.latest_step() if step is None else step
-    finally:
-        manager.close()
+    step = latest_step(directory) if step is None else step
     if step is None:
         raise FileNotFoundError(f"no complete checkpoint in {directory}")
     if has_item(directory, step, POLICY_ITEM):

@@ -63,6 +63,35 @@ def plot_curves(rows: Sequence[dict], out: str | Path, title: str = "") -> Path:
     return out
 
 
+def plot_reward_terms(rows: Sequence[dict], out: str | Path, title: str = "") -> Path:
+    """Write a PNG of every scaled reward term (per second of episode) against env steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not rows:
+        raise ValueError("no metrics rows to plot (is metrics.jsonl empty?)")
+    steps = np.array([r["env_steps"] for r in rows], float) / 1e6
+    dt = 0.02  # s per control step: the env's metrics are per-step contributions
+    terms = sorted(k for k in rows[0] if k.startswith("env/reward/"))
+    fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
+    for key in terms:
+        values = np.array([r.get(key, np.nan) for r in rows], float) / dt
+        ax.plot(steps, values, lw=1.2, label=key.removeprefix("env/reward/"))
+    ax.axhline(0.0, color="k", lw=0.6)
+    ax.set_xlabel("env steps (millions)")
+    ax.set_ylabel("scaled term per second (mean over envs and steps)")
+    ax.legend(fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+    ax.set_title(title or "reward terms (before the clip at 0)", fontsize=10)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Command line: plot RUN_DIR's metrics to --out (default RUN_DIR/curves.png)."""
     from lf2wb_jax.train import read_metrics
@@ -71,6 +100,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--out", type=Path, default=None, help="PNG path (RUN_DIR/curves.png)")
     parser.add_argument("--title", default=None)
+    parser.add_argument("--terms", type=Path, default=None, help="also plot the reward terms here")
     args = parser.parse_args(argv)
     if not (args.run_dir / "metrics.jsonl").is_file():
         print(f"curves: error: no metrics.jsonl in {args.run_dir}", file=sys.stderr)
@@ -80,6 +110,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         rows, args.out or args.run_dir / "curves.png", args.title or str(args.run_dir)
     )
     print(f"wrote {out}")
+    if args.terms is not None:
+        print(f"wrote {plot_reward_terms(rows, args.terms)}")
 
 
 if __name__ == "__main__":

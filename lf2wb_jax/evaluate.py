@@ -2,6 +2,7 @@
 
     python -m lf2wb_jax.evaluate RUN_DIR [RUN_DIR ...] [--protocols P1,P3] [--deltas 0.2,0.8]
         [--trials N] [--p5-backward-s 20] [--durations P1=2,2] [--out-dir D]
+        [--zero-memory-at-switch] [--tracking [--tracking-settle-s 1]]
 
 For every protocol (forward s -> backward s) and difficulty delta, N trials (default: enough that
 every cell's 95% Wilson interval is within +-5 points) run the trained policy in the env built
@@ -14,10 +15,15 @@ A trial succeeds when it runs the whole protocol without termination and its bac
 reaches 90% of the commanded backward distance (`protocols.success`). Reported per cell: success
 rate with its 95% interval, backward-phase body/leg collisions with the terrain, termination
 causes, and the estimator's backward-phase map RMSE (pooled over steps before any fall).
+`--zero-memory-at-switch` also runs every cell's trials with the estimator state reset to its
+initial state at the first backward step (any backbone) and reports that beside the normal run;
+`--tracking` also runs each protocol on flat lanes and reports mean |v_x - v_cmd| per phase.
 
 Per run, in RUN_DIR/eval/: evaluation.md, evaluation.csv, evaluation_traces.npz and
-evaluation_rmse.png. With several runs, also comparison.md/.csv/_traces.npz/_rmse.png in --out-dir
-(default: beside the first run).
+evaluation_rmse.png (and evaluation_tracking.csv with --tracking). With several runs, also
+comparison.md/.csv/_traces.npz/_rmse.png in --out-dir (default: beside the first run). The
+command says where it writes before it starts, shows a progress bar over the rollout batches,
+announces each compile, and lists the files it wrote at the end.
 """
 
 from __future__ import annotations
@@ -36,11 +42,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from envs import registry
 from envs import terrain as terrain_lib
 from envs.lite3 import CAUSES
+from lf2wb_jax import cli
 from lf2wb_jax import protocols as P
+from lf2wb_jax.jax_setup import enable_compilation_cache
 
 EVAL_TERRAIN_TYPES = ("mixed", "offset_gaps")  # the paper's random mixtures of steps and gaps
 EVAL_SEED = 20_240_917  # lanes and trials do not depend on the run being evaluated
@@ -59,12 +68,28 @@ class EvalConfig:
     lanes_per_delta: int = 8  # distinct lanes per delta (types cycled, seeds differ)
     batch: int = 512  # trials simulated at once
     seed: int = EVAL_SEED
+    # Also run every cell with the estimator state zeroed at the forward->backward switch (the
+    # memory ablation): same trials, reported beside the normal run.
+    zero_memory_at_switch: bool = False
+    # Also run `trials` trials of each protocol on flat lanes and report velocity tracking.
+    tracking: bool = False
+    tracking_settle_s: float = 1.0  # s at the start of each phase left out of the tracking error
 
     def __post_init__(self) -> None:
         for name in ("trials", "lanes_per_delta", "batch"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"EvalConfig.{name} must be a positive int, got {value!r}")
+        if not (self.tracking_settle_s >= 0 and math.isfinite(self.tracking_settle_s)):
+            raise ValueError(
+                f"EvalConfig.tracking_settle_s must be >= 0 s, got {self.tracking_settle_s!r}"
+            )
+        shortest = min(min(p.forward_s, p.backward_s) for p in self.protocol_list())
+        if self.tracking and self.tracking_settle_s >= shortest:
+            raise ValueError(
+                f"EvalConfig.tracking_settle_s={self.tracking_settle_s} s leaves nothing to "
+                f"measure of a {shortest:g} s phase"
+            )
         self.protocol_list()  # raises ValueError on an unknown protocol or bad durations
         P.parse_deltas(self.deltas)
         for t in self.terrain_types:
@@ -76,6 +101,29 @@ class EvalConfig:
         durations = {name: (fwd, bwd) for name, fwd, bwd in self.durations}
         return P.get_protocols(self.protocols, durations, self.p5_backward_s)
 
+    @property
+    def batches_per_cell(self) -> int:
+        """Rollout calls per (protocol, delta) cell: ceil(trials / batch)."""
+        return -(-self.trials // min(self.batch, self.trials))
+
+    @property
+    def runs_per_protocol(self) -> int:
+        """Sets of `trials` trials per protocol: one per delta (twice with the memory zeroed at
+        the switch), plus one on flat lanes with tracking."""
+        zeroed, tracking = int(self.zero_memory_at_switch), int(self.tracking)
+        return len(P.parse_deltas(self.deltas)) * (1 + zeroed) + tracking
+
+    def planned_batches(self) -> int:
+        """Rollout calls of one run with these settings (the progress bar's total)."""
+        return len(self.protocol_list()) * self.runs_per_protocol * self.batches_per_cell
+
+    def planned_env_steps(self) -> int:
+        """Env steps of one run with these settings (every trial runs its whole protocol)."""
+        steps = sum(
+            round((p.forward_s + p.backward_s) / P.CONTROL_DT) for p in self.protocol_list()
+        )
+        return steps * self.trials * self.runs_per_protocol
+
 
 # ----------------------------------------------------------------------------------------------
 # The env of one protocol
@@ -83,42 +131,37 @@ class EvalConfig:
 
 def eval_env_config(env_cfg: Any, protocol: P.Protocol, cfg: EvalConfig) -> Any:
     """The run's env config with the protocol's schedule and one level per delta of eval lanes."""
-    terrain = env_cfg.terrain
     types = tuple(cfg.terrain_types[i % len(cfg.terrain_types)] for i in range(cfg.lanes_per_delta))
-    speed = env_cfg.command.forward_speed[1]
-    need = terrain.start_x + protocol.forward_s * speed + terrain.end_margin
-    # Longer protocols than training need longer lanes; the walked part is generated the same way.
-    length = max(terrain.lane_length, math.ceil(need / terrain.resolution) * terrain.resolution)
-    terrain = dataclasses.replace(
-        terrain,
-        lane_length=round(length, 6),
-        num_levels=len(cfg.deltas),
-        level_deltas=tuple(float(d) for d in cfg.deltas),
-        terrain_types=types,
-        protocol_forward_s=max(terrain.protocol_forward_s, protocol.forward_s),
-        seed=cfg.seed,
-    )
-    command = dataclasses.replace(
-        env_cfg.command, t_forward=protocol.forward_s, t_backward=protocol.backward_s
-    )
-    return dataclasses.replace(env_cfg, terrain=terrain, command=command)
+    return P.protocol_env_config(env_cfg, protocol, cfg.deltas, types, cfg.seed)
 
 
 def make_rollout(env: Any, policy: Any, num_steps: int) -> Callable[..., dict[str, jax.Array]]:
-    """Jitted (params, normaliser, keys [N], levels [N], types [N]) -> per-step records [N, T].
+    """Jitted (params, normaliser, keys [N], levels [N], types [N], zero_at []) -> per-step
+    records [N, T].
 
     No auto-reset: after a termination the trial is over (later steps are masked by `alive`).
+    At step `zero_at` (int32; -1: never) the estimator state is replaced by its initial state
+    before the step is acted on: the memory ablation, for any backbone.
     """
 
-    def run(params: Any, normaliser: Any, keys: jax.Array, levels: jax.Array, types: jax.Array):
+    def run(
+        params: Any,
+        normaliser: Any,
+        keys: jax.Array,
+        levels: jax.Array,
+        types: jax.Array,
+        zero_at: jax.Array,
+    ) -> dict[str, jax.Array]:
         pol = dataclasses.replace(policy, params=params, normaliser=normaliser)
         reset = jax.vmap(lambda k, lv, ty: env.reset_on_lane(k, lv, ty, jnp.int32(0), render=True))
         state = reset(keys, levels, types)
         n = keys.shape[0]
+        fresh = pol.estimator.initial_state(n)
 
         def body(carry: tuple, t: jax.Array) -> tuple:
             state, est_state, alive = carry
             obs = state.obs
+            est_state = jax.tree.map(lambda z, s: jnp.where(t == zero_at, z, s), fresh, est_state)
             est_state, action, out = pol.act(est_state, obs, jnp.full((n,), t == 0))
             err = out.map - obs["privileged"]["map"]
             rmse = jnp.sqrt(jnp.mean(jnp.square(err), axis=(-2, -1)))
@@ -128,6 +171,7 @@ def make_rollout(env: Any, policy: Any, num_steps: int) -> Callable[..., dict[st
             terminated = (state.done > 0) & (state.info["truncation"] == 0)
             rec = {
                 "x": state.pipeline_state.qpos[:, 0],
+                "vx": state.obs["privileged"]["base_vel"][:, 0],  # torso frame, after the step
                 "terminated": terminated & alive,
                 "alive": alive,  # alive when the step began (its obs and estimate are valid)
                 "cmd_vx": cmd_vx,
@@ -138,7 +182,7 @@ def make_rollout(env: Any, policy: Any, num_steps: int) -> Callable[..., dict[st
             }
             return (state, est_state, alive & ~terminated), rec
 
-        init = (state, pol.estimator.initial_state(n), jnp.ones((n,), bool))
+        init = (state, fresh, jnp.ones((n,), bool))
         _, recs = jax.lax.scan(body, init, jnp.arange(num_steps))
         return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), recs)
 
@@ -157,6 +201,7 @@ class Cell:
     collision_steps: np.ndarray  # int [N] backward steps with contact
     causes: np.ndarray  # int [N] termination cause (0: none)
     rmse: np.ndarray  # [N, T] estimator map RMSE, NaN after a termination
+    zeroed: Cell | None = None  # the same trials with the memory zeroed at the switch, if run
 
     @property
     def n(self) -> int:
@@ -199,18 +244,155 @@ def cell_from_records(
     )
 
 
+@dataclasses.dataclass
+class Tracking:
+    """Velocity tracking of one protocol on flat lanes: per-trial mean |v_x - v_cmd| (m/s) per
+    phase over the steps after `settle_s` of each phase, before any termination."""
+
+    protocol: P.Protocol
+    settle_s: float
+    forward_error: np.ndarray  # [N] m/s, NaN for a trial with no such step
+    backward_error: np.ndarray  # [N] m/s
+    terminated: np.ndarray  # bool [N]
+
+    @property
+    def n(self) -> int:
+        """Trials."""
+        return int(self.terminated.size)
+
+    @staticmethod
+    def _stats(err: np.ndarray) -> tuple[float, float, int]:
+        ok = err[np.isfinite(err)]
+        if not ok.size:
+            return float("nan"), float("nan"), 0
+        return float(ok.mean()), float(ok.std(ddof=1)) if ok.size > 1 else 0.0, int(ok.size)
+
+    def forward(self) -> tuple[float, float, int]:
+        """Forward phase: (mean over trials, standard deviation across trials, trials counted)."""
+        return self._stats(self.forward_error)
+
+    def backward(self) -> tuple[float, float, int]:
+        """Backward phase: (mean over trials, standard deviation across trials, trials counted)."""
+        return self._stats(self.backward_error)
+
+
+def tracking_from_records(
+    protocol: P.Protocol, sched: P.Schedule, rec: dict, settle_s: float
+) -> Tracking:
+    """Per-trial tracking errors from the rollout records (host arrays [N, T]: vx, cmd_vx,
+    alive, terminated); the first `settle_s` seconds of each phase are left out."""
+    err = np.abs(rec["vx"].astype(np.float64) - rec["cmd_vx"])
+    t = np.arange(err.shape[1])
+    settle = round(settle_s / sched.dt)
+    n_f = sched.forward_steps
+    valid = rec["alive"] & ~rec["terminated"]  # a step that ends in a fall measures nothing
+
+    def phase_mean(mask: np.ndarray) -> np.ndarray:
+        m = valid & mask[None, :]
+        count = m.sum(axis=1)
+        with np.errstate(invalid="ignore"):
+            return np.where(
+                count > 0, np.where(m, err, 0.0).sum(axis=1) / np.maximum(count, 1), np.nan
+            )
+
+    forward = (t >= settle) & (t < n_f)
+    backward = t >= n_f + settle
+    return Tracking(
+        protocol,
+        settle_s,
+        phase_mean(forward),
+        phase_mean(backward),
+        rec["terminated"].any(axis=1),
+    )
+
+
+# What the first compile of a rollout takes, for the message before it: measured on a 2-core CPU
+# for the tiny preset (37 s for P1); on a GPU a guess from the paper-preset update's 68.5 s
+# (docs/benchmarks.md). Later protocols of the same run quote the last compile measured.
+_COMPILE_GUESS_S = {"cpu": 40.0, "gpu": 60.0}
+
+
+class _Runner:
+    """Runs batches of trials through compiled rollouts: prints before each compile, advances
+    the progress bar per batch. One per evaluated policy."""
+
+    def __init__(
+        self, policy: Any, cfg: EvalConfig, log: Callable[[str], None], progress: Any
+    ) -> None:
+        self.policy, self.cfg, self.log, self.progress = policy, cfg, log, progress
+        self.batch = min(cfg.batch, cfg.trials)
+        platform = jax.devices()[0].platform
+        self.compile_guess = _COMPILE_GUESS_S.get(platform, _COMPILE_GUESS_S["gpu"])
+
+    def compile(self, env: Any, steps: int, what: str) -> Callable[..., dict[str, jax.Array]]:
+        """The rollout of `steps` steps in `env`, compiled for one batch (with a message)."""
+        b, pol = self.batch, self.policy
+        args = (
+            pol.params,
+            pol.normaliser,
+            jax.random.split(jax.random.PRNGKey(0), b),
+            jnp.zeros((b,), jnp.int32),
+            jnp.zeros((b,), jnp.int32),
+            jnp.int32(-1),
+        )
+        self.log(
+            f"  compiling the rollout of {what} ({steps} steps x {b} trials), about "
+            f"{self.compile_guess:.0f} s on first run (seconds once cached)"
+        )
+        t0 = time.perf_counter()
+        compiled = make_rollout(env, pol, steps).lower(*args).compile()
+        self.compile_guess = max(time.perf_counter() - t0, 1.0)
+        self.log(f"  compiled in {time.perf_counter() - t0:.1f} s")
+        return compiled
+
+    def trials(
+        self,
+        rollout: Callable[..., dict[str, jax.Array]],
+        key: jax.Array,
+        level: int,
+        lanes: np.ndarray,
+        zero_at: int = -1,
+        label: str = "",
+    ) -> dict[str, np.ndarray]:
+        """`cfg.trials` trials (keys split from `key`) on lane `lanes[i]` of `level`: records [N, T]."""
+        cfg, b, pol = self.cfg, self.batch, self.policy
+        keys = jax.random.split(key, cfg.trials)
+        recs = []
+        for s in range(0, cfg.trials, b):
+            # The last batch is padded (repeating trials) so that one compilation serves all.
+            idx = np.minimum(np.arange(s, s + b), cfg.trials - 1)
+            m = min(b, cfg.trials - s)
+            out = rollout(
+                pol.params,
+                pol.normaliser,
+                keys[idx],
+                jnp.full((b,), level, jnp.int32),
+                jnp.asarray(lanes[idx], jnp.int32),
+                jnp.int32(zero_at),
+            )
+            recs.append(jax.tree.map(lambda x, m=m: np.asarray(x)[:m], out))
+            if self.progress is not None:
+                self.progress.set_postfix_str(label, refresh=False)
+                self.progress.update(1)
+        return {k: np.concatenate([r[k] for r in recs]) for k in recs[0]}
+
+
+def _default_make_env(name: str, env_cfg: Any) -> Any:
+    return registry.make(name, config=env_cfg)
+
+
 def evaluate_run(
     run: str | Path,
     cfg: EvalConfig,
     log: Callable[[str], None] = print,
     make_env: Callable[[str, Any], Any] | None = None,
+    progress: Any = None,
 ) -> tuple[Any, list[Cell]]:
     """Evaluate one run directory (or checkpoint path) in every protocol x delta cell.
 
     `make_env(env_name, env_config)` builds the env (default `envs.registry.make`; tests pass a
     stand-in with the same reset_on_lane/step interface).
     """
-    make_env = make_env or (lambda name, env_cfg: registry.make(name, config=env_cfg))
     from lf2wb_jax.train import load_policy
 
     path = Path(run)
@@ -221,42 +403,88 @@ def evaluate_run(
     except FileNotFoundError as err:
         raise FileNotFoundError(f"{path}: no complete checkpoint found ({err})") from None
     log(f"{path}: {policy.config.backbone} policy, checkpoint step {policy.step}")
+    return policy, evaluate_policy(policy, cfg, log, make_env, progress)
+
+
+def evaluate_policy(
+    policy: Any,
+    cfg: EvalConfig,
+    log: Callable[[str], None] = print,
+    make_env: Callable[[str, Any], Any] | None = None,
+    progress: Any = None,
+) -> list[Cell]:
+    """Every protocol x delta cell of a loaded policy (`train.LoadedPolicy`), in that order;
+    with `cfg.zero_memory_at_switch` each cell also holds the ablation's outcomes (`Cell.zeroed`).
+
+    `progress` (a tqdm bar or None) advances by one per rollout batch.
+    """
+    make_env = make_env or _default_make_env
+    runner = _Runner(policy, cfg, log, progress)
     cells: list[Cell] = []
     deltas = P.parse_deltas(cfg.deltas)
+    lanes = np.arange(cfg.trials) % cfg.lanes_per_delta
     for pi, protocol in enumerate(cfg.protocol_list()):
-        env_cfg = eval_env_config(policy.config.env, protocol, cfg)
-        env = make_env(policy.config.run.env_name, env_cfg)
+        env = make_env(
+            policy.config.run.env_name, eval_env_config(policy.config.env, protocol, cfg)
+        )
         sched = protocol.schedule(env.dt)
-        rollout = make_rollout(env, policy, sched.total_steps)
+        rollout = runner.compile(env, sched.total_steps, protocol.label)
         for di, delta in enumerate(deltas):
             t0 = time.perf_counter()
             key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), pi), di)
-            keys = jax.random.split(key, cfg.trials)
-            lanes = np.arange(cfg.trials) % cfg.lanes_per_delta
-            recs = []
-            batch = min(cfg.batch, cfg.trials)
-            for s in range(0, cfg.trials, batch):
-                # The last batch is padded (repeating trials) so that one compilation serves all.
-                idx = np.minimum(np.arange(s, s + batch), cfg.trials - 1)
-                m = min(batch, cfg.trials - s)
-                out = rollout(
-                    policy.params,
-                    policy.normaliser,
-                    keys[idx],
-                    jnp.full((batch,), di, jnp.int32),
-                    jnp.asarray(lanes[idx], jnp.int32),
-                )
-                recs.append(jax.tree.map(lambda x, m=m: np.asarray(x)[:m], out))
-            rec = {k: np.concatenate([r[k] for r in recs]) for k in recs[0]}
+            label = f"{protocol.name} δ={delta:g}"
+            rec = runner.trials(rollout, key, di, lanes, label=label)
             cell = cell_from_records(protocol, delta, sched, rec, env.dt)
-            cells.append(cell)
             rate, lo, hi = cell.rate()
-            log(
+            line = (
                 f"  {protocol.label} delta={delta:g}: success {rate:.1f}% [{lo:.1f}, {hi:.1f}], "
                 f"backward collisions {cell.collision_rate():.1f}%, backward RMSE "
-                f"{cell.backward_rmse():.3f} m ({time.perf_counter() - t0:.1f} s)"
+                f"{cell.backward_rmse():.3f} m"
             )
-    return policy, cells
+            if cfg.zero_memory_at_switch:
+                rec = runner.trials(
+                    rollout, key, di, lanes, sched.forward_steps, label + " memory zeroed"
+                )
+                cell.zeroed = cell_from_records(protocol, delta, sched, rec, env.dt)
+                z_rate, _, _ = cell.zeroed.rate()
+                line += (
+                    f"; memory zeroed at the switch: success {z_rate:.1f}%, backward RMSE "
+                    f"{cell.zeroed.backward_rmse():.3f} m"
+                )
+            cells.append(cell)
+            log(f"{line} ({time.perf_counter() - t0:.1f} s)")
+    return cells
+
+
+def evaluate_tracking(
+    policy: Any,
+    cfg: EvalConfig,
+    log: Callable[[str], None] = print,
+    make_env: Callable[[str, Any], Any] | None = None,
+    progress: Any = None,
+) -> list[Tracking]:
+    """Velocity tracking of a loaded policy in each protocol on flat lanes: `cfg.trials` trials
+    per protocol, mean |v_x - v_cmd| per phase (torso-frame forward velocity, m/s)."""
+    make_env = make_env or _default_make_env
+    runner = _Runner(policy, cfg, log, progress)
+    out: list[Tracking] = []
+    lanes = np.zeros(cfg.trials, np.int64)
+    for pi, protocol in enumerate(cfg.protocol_list()):
+        env_cfg = P.protocol_env_config(policy.config.env, protocol, (0.0,), ("flat",), cfg.seed)
+        env = make_env(policy.config.run.env_name, env_cfg)
+        sched = protocol.schedule(env.dt)
+        rollout = runner.compile(env, sched.total_steps, f"{protocol.label} on flat lanes")
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), pi), 10_000)
+        label = f"{protocol.name} flat (tracking)"
+        rec = runner.trials(rollout, key, 0, lanes, label=label)
+        tr = tracking_from_records(protocol, sched, rec, cfg.tracking_settle_s)
+        (fm, fs, _), (bm, bs, _) = tr.forward(), tr.backward()
+        log(
+            f"  {protocol.label} flat: |v_x - v_cmd| forward {fm:.3f} ± {fs:.3f} m/s, "
+            f"backward {bm:.3f} ± {bs:.3f} m/s ({int(tr.terminated.sum())} of {tr.n} terminated)"
+        )
+        out.append(tr)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -266,6 +494,11 @@ def evaluate_run(
 def _fmt_rate(cell: Cell) -> str:
     rate, lo, hi = cell.rate()
     return f"{rate:.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def _fmt_mean_sd(stats: tuple[float, float, int]) -> str:
+    mean, sd, _ = stats
+    return "n/a" if math.isnan(mean) else f"{mean:.3f} ± {sd:.3f}"
 
 
 def paper_table(rows: Sequence[tuple[str, list[Cell]]], value: Callable[[Cell], str]) -> str:
@@ -278,10 +511,29 @@ def paper_table(rows: Sequence[tuple[str, list[Cell]]], value: Callable[[Cell], 
     return "\n".join(lines)
 
 
+def tracking_table(rows: Sequence[tuple[str, list[Tracking]]]) -> str:
+    """Markdown: a row per run and protocol, mean ± sd across trials of |v_x - v_cmd| per phase."""
+    head = ["Estimator backbone", "protocol", "trials", "terminated",
+            "forward |v_x - v_cmd| (m/s)", "backward |v_x - v_cmd| (m/s)"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for label, tracks in rows:
+        for t in tracks:
+            cols = [label, t.protocol.label, str(t.n), str(int(t.terminated.sum())),
+                    _fmt_mean_sd(t.forward()), _fmt_mean_sd(t.backward())]  # fmt: skip
+            lines.append("| " + " | ".join(cols) + " |")
+    return "\n".join(lines)
+
+
 def write_tables(
-    out_dir: Path, stem: str, rows: Sequence[tuple[str, list[Cell]]], cfg: EvalConfig, note: str
+    out_dir: Path,
+    stem: str,
+    rows: Sequence[tuple[str, list[Cell]]],
+    cfg: EvalConfig,
+    note: str,
+    tracking: Sequence[tuple[str, list[Tracking]]] = (),
 ) -> dict[str, Path]:
-    """Markdown + CSV + traces + PNG for `rows` (label, cells) into out_dir/stem.*."""
+    """Markdown + CSV + traces + PNG for `rows` (label, cells) into out_dir/stem.*; with
+    `tracking` (label, results) also its table in the Markdown and stem_tracking.csv."""
     out_dir.mkdir(parents=True, exist_ok=True)
     device = jax.devices()[0].device_kind
     protocols = cfg.protocol_list()
@@ -293,8 +545,9 @@ def write_tables(
         "figure": out_dir / f"{stem}_rmse.png",
     }
     labels = ", ".join(p.label for p in protocols)
+    title = rows[0][0] if len(rows) == 1 else f"{len(rows)} runs side by side"
     md = [
-        f"# Policy evaluation ({stem})\n",
+        f"# Policy evaluation: {title}\n",
         f"{note}Device: {device}. Protocols: {labels}. {rows[0][1][0].n} trials per cell, seed {cfg.seed}; "
         "success = no termination and backward travel >= 90% of the commanded distance. "
         "Cells: success % [95% Wilson interval].\n",
@@ -304,22 +557,64 @@ def write_tables(
         "\nEstimator backward-phase map RMSE (m, before any fall):\n",
         paper_table(rows, lambda c: f"{c.backward_rmse():.3f}"),
     ]
+    zeroed = all(c.zeroed is not None for _, cells in rows for c in cells)
+    if zeroed:
+        md += [
+            "\n## Memory zeroed at the forward->backward switch\n",
+            "The same trials with the estimator state reset to its initial state at the first "
+            "backward step (`--zero-memory-at-switch`): what the memory of the forward walk is "
+            "worth. Success % [95% Wilson interval]:\n",
+            paper_table(rows, lambda c: _fmt_rate(c.zeroed)),
+            "\nEstimator backward-phase map RMSE with the memory zeroed (m, before any fall):\n",
+            paper_table(rows, lambda c: f"{c.zeroed.backward_rmse():.3f}"),
+        ]
+    if tracking:
+        md += [
+            "\n## Velocity tracking on flat lanes\n",
+            f"Mean over the steps of each phase of |v_x - v_cmd| (torso-frame forward velocity "
+            f"against the command, m/s), leaving out the first {cfg.tracking_settle_s:g} s of each "
+            f"phase and any step after a fall; mean ± standard deviation across {cfg.trials} "
+            "trials (`--tracking`).\n",
+            tracking_table(tracking),
+        ]
     paths["markdown"].write_text("\n".join(md) + "\n")
     with paths["csv"].open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["run", "protocol", "forward_s", "backward_s", "delta", "trials", "successes",
                     "success_pct", "ci_low_pct", "ci_high_pct", "backward_collision_pct",
                     "mean_backward_collision_steps", "backward_rmse_m",
-                    *[f"terminated_{c}" for c in CAUSES[1:]], "device"])  # fmt: skip
+                    *[f"terminated_{c}" for c in CAUSES[1:]], "zeroed_successes",
+                    "zeroed_success_pct", "zeroed_ci_low_pct", "zeroed_ci_high_pct",
+                    "zeroed_backward_rmse_m", "device"])  # fmt: skip
         for label, cells in rows:
             for c in cells:
                 rate, lo, hi = c.rate()
                 causes = [int((c.causes == i).sum()) for i in range(1, len(CAUSES))]
+                z = ["", "", "", "", ""]
+                if c.zeroed is not None:
+                    z_rate, z_lo, z_hi = c.zeroed.rate()
+                    z = [int(c.zeroed.success.sum()), f"{z_rate:.2f}", f"{z_lo:.2f}",
+                         f"{z_hi:.2f}", f"{c.zeroed.backward_rmse():.5f}"]  # fmt: skip
                 w.writerow([label, c.protocol.name, c.protocol.forward_s, c.protocol.backward_s,
                             c.delta, c.n, int(c.success.sum()), f"{rate:.2f}", f"{lo:.2f}",
                             f"{hi:.2f}", f"{c.collision_rate():.2f}",
                             f"{c.collision_steps.mean():.2f}", f"{c.backward_rmse():.5f}",
-                            *causes, device])  # fmt: skip
+                            *causes, *z, device])  # fmt: skip
+    if tracking:
+        paths["tracking_csv"] = out_dir / f"{stem}_tracking.csv"
+        with paths["tracking_csv"].open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["run", "protocol", "forward_s", "backward_s", "trials", "terminated",
+                        "settle_s", "forward_mean_mps", "forward_sd_mps", "forward_trials",
+                        "backward_mean_mps", "backward_sd_mps", "backward_trials",
+                        "device"])  # fmt: skip
+            for label, tracks in tracking:
+                for t in tracks:
+                    (fm, fs, fn), (bm, bs, bn) = t.forward(), t.backward()
+                    w.writerow([label, t.protocol.name, t.protocol.forward_s,
+                                t.protocol.backward_s, t.n, int(t.terminated.sum()), t.settle_s,
+                                f"{fm:.5f}", f"{fs:.5f}", fn, f"{bm:.5f}", f"{bs:.5f}", bn,
+                                device])  # fmt: skip
     traces = {
         f"{label}/{c.protocol.name}/{c.delta:g}": P.mean_trace(c.rmse[:, c.forward_steps :])
         for label, cells in rows
@@ -342,9 +637,47 @@ def write_tables(
     return paths
 
 
+PROG = "evaluate"
+# Above this many env steps a CPU evaluation takes long enough to suggest smaller options.
+CPU_HINT_ENV_STEPS = 200_000
+QUICK_OPTIONS = "--trials 20 --protocols P1 --deltas 0.2"
+
+
 def run_label(policy: Any, run: str | Path) -> str:
     """A row label: the backbone and the run directory's name."""
     return f"{policy.config.backbone} ({Path(run).resolve().name})"
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
+def _plan_lines(cfg: EvalConfig, runs: Sequence[Path], comparison: Path | None) -> list[str]:
+    """What main prints before any work: the size of the job, where it writes, and (on a CPU,
+    for a large job) the options that make it small."""
+    protocols, deltas = cfg.protocol_list(), P.parse_deltas(cfg.deltas)
+    extras = [
+        name
+        for name, on in (("memory zeroed at the switch", cfg.zero_memory_at_switch),
+                         ("tracking on flat lanes", cfg.tracking))
+        if on
+    ]  # fmt: skip
+    lines = [
+        f"evaluate: {_count(len(runs), 'run')} x {_count(len(protocols), 'protocol')} x "
+        f"{_count(len(deltas), 'delta')} x {_count(cfg.trials, 'trial')}"
+        + (f", plus {' and '.join(extras)}" if extras else "")
+        + f" = {cfg.planned_env_steps() * len(runs):,} env steps"
+    ]
+    for run in runs:
+        lines.append(f"  results of {run} go to {run / 'eval'}/ (evaluation.md, .csv, ...)")
+    if comparison is not None:
+        lines.append(f"  the runs side by side go to {comparison}/ (comparison.md, .csv, ...)")
+    if jax.devices()[0].platform == "cpu" and cfg.planned_env_steps() > CPU_HINT_ENV_STEPS:
+        lines.append(
+            "  on a CPU this takes a long time; for a first look pass fewer trials, protocols "
+            f"or deltas, e.g. {QUICK_OPTIONS}"
+        )
+    return lines
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
@@ -365,28 +698,64 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
     ap.add_argument("--lanes-per-delta", type=int, default=None)
     ap.add_argument("--batch", type=int, default=None, help="trials simulated at once")
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument(
+        "--zero-memory-at-switch",
+        action="store_true",
+        help="also run every cell with the estimator state zeroed at the forward->backward "
+        "switch, reported beside the normal run",
+    )
+    ap.add_argument(
+        "--tracking",
+        action="store_true",
+        help="also run each protocol on flat lanes and report mean |v_x - v_cmd| per phase",
+    )
+    ap.add_argument(
+        "--tracking-settle-s",
+        type=float,
+        default=None,
+        help="seconds at the start of each phase left out of the tracking error (default 1)",
+    )
     ap.add_argument("--out-dir", type=Path, default=None, help="comparison output (several runs)")
     args = ap.parse_args(argv)
     try:
         cfg = _config_from_args(args)
-        results = []
-        for run in args.runs:
-            policy, cells = evaluate_run(run, cfg, log=lambda s: print(s, flush=True))
-            label = run_label(policy, run)
-            note = f"Run: {Path(run).resolve()} (checkpoint step {policy.step}). "
-            paths = write_tables(Path(run) / "eval", "evaluation", [(label, cells)], cfg, note)
-            (Path(run) / "eval" / "eval_config.json").write_text(
-                json.dumps(dataclasses.asdict(cfg), indent=1)
-            )
-            print(paths["markdown"].read_text(), flush=True)
-            results.append((label, cells))
-        if len(results) > 1:
-            out = args.out_dir or Path(args.runs[0]).parent / "comparison"
-            paths = write_tables(out, "comparison", results, cfg, "Runs side by side. ")
-            print(paths["markdown"].read_text(), flush=True)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"evaluate: error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+    except ValueError as err:
+        cli.fail(PROG, str(err))
+    runs = [Path(r) for r in args.runs]
+    comparison = (args.out_dir or runs[0].parent / "comparison") if len(runs) > 1 else None
+    # Every run is loaded before any is evaluated: a bad directory costs seconds, not the
+    # minutes spent on the runs before it.
+    policies = [cli.load_policy_or_exit(PROG, run) for run in runs]
+    for line in _plan_lines(cfg, runs, comparison):
+        print(line, flush=True)
+    enable_compilation_cache()
+    results, tracked, written = [], [], []
+    for run, policy in zip(runs, policies, strict=True):
+        label = run_label(policy, run)
+        with tqdm(total=cfg.planned_batches(), desc=label, unit="batch", dynamic_ncols=True) as bar:
+            log = lambda s: tqdm.write(s, file=sys.stdout)
+            log(f"{run}: {policy.config.backbone} policy, checkpoint step {policy.step}")
+            try:
+                cells = evaluate_policy(policy, cfg, log, progress=bar)
+                tracking = evaluate_tracking(policy, cfg, log, progress=bar) if cfg.tracking else []
+            except ValueError as err:
+                bar.close()
+                cli.fail(PROG, f"{run}: {err}")
+        note = f"Run: {run.resolve()} (checkpoint step {policy.step}). "
+        track_rows = [(label, tracking)] if cfg.tracking else []
+        paths = write_tables(run / "eval", "evaluation", [(label, cells)], cfg, note, track_rows)
+        (run / "eval" / "eval_config.json").write_text(
+            json.dumps(dataclasses.asdict(cfg), indent=1)
+        )
+        print(paths["markdown"].read_text(), flush=True)
+        results.append((label, cells))
+        tracked += track_rows
+        written += [*paths.values(), run / "eval" / "eval_config.json"]
+    if comparison is not None:
+        paths = write_tables(comparison, "comparison", results, cfg, "Runs side by side. ", tracked)
+        print(paths["markdown"].read_text(), flush=True)
+        written += list(paths.values())
+    print("evaluate: wrote\n" + "\n".join(f"  {p}" for p in written), flush=True)
     return paths
 
 
@@ -403,10 +772,12 @@ def _config_from_args(args: argparse.Namespace) -> EvalConfig:
         "protocols": tuple(n.strip() for n in args.protocols.split(",") if n.strip()),
         "p5_backward_s": args.p5_backward_s,
         "durations": tuple(durations),
+        "zero_memory_at_switch": args.zero_memory_at_switch,
+        "tracking": args.tracking,
     }
     if args.deltas is not None:
         kw["deltas"] = P.parse_deltas(args.deltas)
-    for name in ("trials", "lanes_per_delta", "batch", "seed"):
+    for name in ("trials", "lanes_per_delta", "batch", "seed", "tracking_settle_s"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
     return EvalConfig(**kw)

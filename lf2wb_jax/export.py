@@ -27,11 +27,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import importlib
 import io
 import itertools
 import json
 import logging
-import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -40,6 +40,8 @@ import jax
 import jax.extend.core as jex
 import jax.numpy as jnp
 import numpy as np
+
+from lf2wb_jax import cli
 
 Array = jax.Array
 
@@ -63,6 +65,16 @@ PROPRIO_LAYOUT: tuple[tuple[str, int, str], ...] = (
     ("last_action", 12, "the previous step's `action` output"),
     ("command", 3, "vx (m/s), vy (m/s), yaw rate (rad/s), torso frame"),
 )
+
+
+# Python modules each format needs. ONNX comes with the `export` extra (jax2onnx, onnx,
+# onnxruntime: hundreds of MB, and jax2onnx pins orbax-checkpoint), so the default install does
+# not carry it; flatbuffers (jax.export's serializer, 0.3 MB of pure Python) is a dependency.
+FORMAT_MODULES: dict[str, tuple[str, ...]] = {"onnx": ("onnx", "jax2onnx"), "jax": ("flatbuffers",)}
+INSTALL_HINT = {
+    "onnx": 'pip install -e ".[export]" (or --format jax for the jax.export artifact alone)',
+    "jax": "pip install flatbuffers (a dependency of lf2wb-jax: pip install -e .)",
+}
 
 
 class ExportError(ValueError):
@@ -468,6 +480,29 @@ def _simplify_for_onnx(fn: Callable[..., Any], specs: Sequence[jax.ShapeDtypeStr
 # ----------------------------------------------------------------------------------------------
 
 
+def missing_modules(names: Sequence[str]) -> list[str]:
+    """The modules among `names` that cannot be imported here."""
+    missing = []
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            missing.append(name)
+    return missing
+
+
+def check_dependencies(config: ExportConfig) -> None:
+    """Raise ExportError (one line: what is missing and how to install it) if a format of
+    `config` cannot be written with the modules installed here."""
+    for fmt in config.formats:
+        missing = missing_modules(FORMAT_MODULES[fmt])
+        if missing:
+            what = "ONNX export" if fmt == "onnx" else "jax.export serialization"
+            raise ExportError(
+                f"{what} needs {', '.join(missing)}, not installed: {INSTALL_HINT[fmt]}"
+            )
+
+
 def export_onnx(step: PolicyStep, opset: int = 23) -> bytes:
     """The step as a serialized ONNX model (weights inside, one file), metadata in its props."""
     import onnx
@@ -649,19 +684,19 @@ def scripted_episode(
 def _checkpoint_dir(run_dir: Path) -> Path:
     """The directory `train.load_policy` reads for `run_dir`; ExportError if it holds no checkpoint."""
     from lf2wb_jax import checkpoint as ckpt
-    from lf2wb_jax.train import CHECKPOINT_DIR
+    from lf2wb_jax.train import CHECKPOINT_DIR, COMPACT_DIR
 
     if not run_dir.is_dir():
         raise ExportError(f"run directory {run_dir} does not exist")
-    candidates = [run_dir / CHECKPOINT_DIR, run_dir]
+    candidates = [run_dir / CHECKPOINT_DIR, run_dir / COMPACT_DIR, run_dir]
     if run_dir.name.isdigit():
         candidates.append(run_dir.parent)
     for d in candidates:
         if d.is_dir() and ckpt.latest_step(d) is not None:
             return d
     raise ExportError(
-        f"{run_dir} holds no complete checkpoint (looked in {run_dir / CHECKPOINT_DIR} and "
-        f"{run_dir}); train first, or pass a run directory written by train.py"
+        f"{run_dir} holds no complete checkpoint (looked in {run_dir / CHECKPOINT_DIR}, "
+        f"{run_dir / COMPACT_DIR} and {run_dir}); train first, or pass a run directory written by train.py"
     )
 
 
@@ -684,6 +719,7 @@ def export_policy(
     run_dir, out = Path(run_dir), Path(out)
     _prepare_out_dir(out, force)
     _checkpoint_dir(run_dir)
+    check_dependencies(config)
     from lf2wb_jax.train import load_policy
 
     step = make_policy_step(load_policy(run_dir))
@@ -692,6 +728,7 @@ def export_policy(
 
 def write_export(step: PolicyStep, out: str | Path, config: ExportConfig) -> dict[str, Path]:
     """Serialize `step` in `config.formats` and write the artifacts + JSON + initial state to `out`."""
+    check_dependencies(config)
     out = Path(out)
     blobs: dict[str, bytes] = {}
     meta = dict(step.metadata)
@@ -751,10 +788,17 @@ def main(argv: Sequence[str] | None = None) -> None:
             opset=args.opset,
             jax_platforms=tuple(p for p in args.jax_platforms.split(",") if p),
         )
-        paths = export_policy(args.run_dir, args.out, config, force=args.force)
+        # The cheap checks first, so a missing extra is reported before a checkpoint is read.
+        _prepare_out_dir(args.out, args.force)
+        _checkpoint_dir(args.run_dir)
+        check_dependencies(config)
     except (ExportError, FileNotFoundError) as err:
-        print(f"export: error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+        cli.fail("export", str(err))
+    policy = cli.load_policy_or_exit("export", args.run_dir)
+    try:
+        paths = write_export(make_policy_step(policy), args.out, config)
+    except ExportError as err:
+        cli.fail("export", str(err))
     meta = read_metadata(args.out)
     print(
         f"exported {meta['source']['backbone']} policy (checkpoint step {meta['source']['step']}, "

@@ -1,10 +1,12 @@
 """The paper's forward/backward evaluation protocols, the success function and their statistics.
 
 Everything here is small, pure and host-side (NumPy): the schedules are consumed by `scripted.py`,
-`memory_bench.py` and `evaluate.py`, and the statistics by their tables. One protocol is a forward
+`memory_bench.py` and `evaluate.py`, the statistics by their tables, and a protocol's env config
+(`protocol_env_config`) by `evaluate.py` and the viewer's `recording.py` alike. One protocol is a forward
 phase of `forward_s` seconds followed by a backward phase of `backward_s` seconds along the same
 lane, without turning (paper, Sec. IV-A). Step `t` of a rollout is in the backward phase exactly
-when `t >= forward_steps`.
+when `t >= forward_steps` (plus `pause_steps` where a protocol stands still between the phases: the
+memory benchmark's "robot that waits").
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import dataclasses
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -23,15 +26,19 @@ SUCCESS_FRACTION = 0.9
 # Two-sided 95% normal quantile, Phi^-1(0.975).
 Z_95 = 1.959963984540054
 CONTROL_DT = 0.02  # seconds; the env's 50 Hz control step
+# Phase codes per step (Schedule.phase, scripted.Pose.phase).
+FORWARD, BACKWARD, STANDING = 0, 1, 2
 
 
 @dataclasses.dataclass(frozen=True)
 class Protocol:
-    """One forward -> backward schedule: `forward_s` seconds forward, then `backward_s` back."""
+    """One forward -> backward schedule: `forward_s` seconds forward, then `backward_s` back;
+    `pause_s` seconds standing still between the two (0 in the paper's protocols)."""
 
     name: str
     forward_s: float
     backward_s: float
+    pause_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.name:
@@ -40,37 +47,50 @@ class Protocol:
             raise ValueError(f"Protocol.forward_s must be > 0, got {self.forward_s!r}")
         if not (self.backward_s > 0 and math.isfinite(self.backward_s)):
             raise ValueError(f"Protocol.backward_s must be > 0, got {self.backward_s!r}")
+        if not (self.pause_s >= 0 and math.isfinite(self.pause_s)):
+            raise ValueError(f"Protocol.pause_s must be >= 0, got {self.pause_s!r}")
 
     @property
     def label(self) -> str:
-        """Header in the paper's style, e.g. 'P1 (F10s->B10s)'."""
-        return f"{self.name} (F{self.forward_s:g}s->B{self.backward_s:g}s)"
+        """Header in the paper's style, e.g. 'P1 (F10s->B10s)', or 'P1 (F10s->S5s->B10s)' with a
+        5 s pause."""
+        pause = f"S{self.pause_s:g}s->" if self.pause_s else ""
+        return f"{self.name} (F{self.forward_s:g}s->{pause}B{self.backward_s:g}s)"
+
+    def with_pause(self, pause_s: float) -> Protocol:
+        """This protocol with `pause_s` seconds of standing still before the backward phase,
+        named e.g. 'P1_pause5' (the name unchanged for a pause of 0)."""
+        name = self.name if pause_s == 0 else f"{self.name}_pause{pause_s:g}"
+        return Protocol(name, self.forward_s, self.backward_s, float(pause_s))
 
     def schedule(self, dt: float = CONTROL_DT) -> Schedule:
         """The protocol in control steps of `dt` seconds."""
         return Schedule.from_protocol(self, dt)
 
 
-def _steps(seconds: float, dt: float, what: str) -> int:
+def _steps(seconds: float, dt: float, what: str, allow_zero: bool = False) -> int:
     """Whole control steps in `seconds`; refuses durations that are not a multiple of `dt`."""
     n = round(seconds / dt)
-    if n < 1 or abs(n * dt - seconds) > 1e-6 * max(1.0, seconds):
-        raise ValueError(f"{what}={seconds!r} s is not a positive multiple of dt={dt!r} s")
+    if n < (0 if allow_zero else 1) or abs(n * dt - seconds) > 1e-6 * max(1.0, seconds):
+        kind = "non-negative" if allow_zero else "positive"
+        raise ValueError(f"{what}={seconds!r} s is not a {kind} multiple of dt={dt!r} s")
     return n
 
 
 @dataclasses.dataclass(frozen=True)
 class Schedule:
-    """A protocol in control steps: steps [0, forward_steps) forward, then backward_steps back."""
+    """A protocol in control steps: steps [0, forward_steps) forward, then pause_steps standing
+    still, then backward_steps back (from step `backward_start`)."""
 
     protocol: Protocol
     dt: float
     forward_steps: int
     backward_steps: int
+    pause_steps: int = 0
 
     @classmethod
     def from_protocol(cls, protocol: Protocol, dt: float = CONTROL_DT) -> Schedule:
-        """Convert seconds to steps (both durations must be multiples of `dt`)."""
+        """Convert seconds to steps (every duration must be a multiple of `dt`)."""
         if not dt > 0:
             raise ValueError(f"Schedule.dt must be > 0, got {dt!r}")
         return cls(
@@ -78,29 +98,41 @@ class Schedule:
             dt,
             _steps(protocol.forward_s, dt, f"{protocol.name}.forward_s"),
             _steps(protocol.backward_s, dt, f"{protocol.name}.backward_s"),
+            _steps(protocol.pause_s, dt, f"{protocol.name}.pause_s", allow_zero=True),
         )
+
+    @property
+    def backward_start(self) -> int:
+        """First step of the backward phase (after the forward phase and the pause)."""
+        return self.forward_steps + self.pause_steps
 
     @property
     def total_steps(self) -> int:
         """Length of the whole rollout in control steps."""
-        return self.forward_steps + self.backward_steps
+        return self.forward_steps + self.pause_steps + self.backward_steps
 
     def phase(self, t: np.ndarray | int) -> np.ndarray:
-        """Phase of step(s) `t` (int, any shape; jnp arrays too): int32, 0 forward, 1 backward."""
+        """Phase of step(s) `t` (int, any shape; jnp arrays too): int32 FORWARD (0), BACKWARD
+        (1) or STANDING (2, the pause)."""
         t = np.asarray(t) if isinstance(t, int) else t
-        return (t >= self.forward_steps).astype(np.int32)
+        backward = (t >= self.backward_start).astype(np.int32)
+        standing = (t >= self.forward_steps) & (t < self.backward_start)
+        return backward + STANDING * standing.astype(np.int32)
 
     def phases(self) -> np.ndarray:
         """Phase of every step, int32 [total_steps]."""
         return self.phase(np.arange(self.total_steps))
 
     def commanded_vx(self, forward_speed: float, backward_speed: float) -> np.ndarray:
-        """Commanded body-x velocity per step, m/s [total_steps]: +forward, then -backward speed."""
+        """Commanded body-x velocity per step, m/s [total_steps]: +forward, 0 while standing, then
+        -backward speed."""
         if forward_speed < 0 or backward_speed < 0:
             raise ValueError(
                 f"speeds are magnitudes, got forward={forward_speed!r} backward={backward_speed!r}"
             )
-        return np.where(self.phases() == 0, forward_speed, -backward_speed).astype(np.float32)
+        speed = {FORWARD: forward_speed, BACKWARD: -backward_speed, STANDING: 0.0}
+        phases = self.phases()
+        return np.select([phases == k for k in speed], list(speed.values())).astype(np.float32)
 
 
 def paper_protocols(p5_backward_s: float = 30.0) -> dict[str, Protocol]:
@@ -143,6 +175,40 @@ def get_protocols(
     if not out:
         raise ValueError("no protocol selected")
     return out
+
+
+def protocol_env_config(
+    env_cfg: Any,
+    protocol: Protocol,
+    deltas: Sequence[float],
+    terrain_types: Sequence[str],
+    seed: int,
+) -> Any:
+    """A run's `EnvConfig` for one protocol: the protocol's command schedule and one level per
+    delta (lanes of `terrain_types`, seed `seed`), lanes lengthened to hold the forward phase.
+
+    The one place that builds a protocol's env, for evaluation and for the viewer's recordings:
+    a protocol's forward phase is often longer than training's, and its lane must hold it at the
+    top forward speed (`envs.terrain.check_lane_fits`). Only `lane_length` grows; the walked part
+    of a lane is generated exactly as in training.
+    """
+    terrain = env_cfg.terrain
+    speed = max(env_cfg.command.forward_speed[1], terrain.max_forward_speed)
+    need = terrain.start_x + protocol.forward_s * speed + terrain.end_margin
+    length = max(terrain.lane_length, math.ceil(need / terrain.resolution) * terrain.resolution)
+    terrain = dataclasses.replace(
+        terrain,
+        lane_length=round(length, 6),
+        num_levels=len(deltas),
+        level_deltas=tuple(float(d) for d in deltas),
+        terrain_types=tuple(terrain_types),
+        protocol_forward_s=max(terrain.protocol_forward_s, protocol.forward_s),
+        seed=seed,
+    )
+    command = dataclasses.replace(
+        env_cfg.command, t_forward=protocol.forward_s, t_backward=protocol.backward_s
+    )
+    return dataclasses.replace(env_cfg, terrain=terrain, command=command)
 
 
 def parse_deltas(deltas: str | Sequence[float] | None) -> tuple[float, ...]:
@@ -293,12 +359,15 @@ def plot_backward_traces(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    # Constrained layout makes room for the suptitle, and a tight bounding box keeps a title
+    # wider than a small grid whole (tight_layout clipped it at the figure's edges).
     fig, axes = plt.subplots(
         len(deltas),
         len(protocols),
         figsize=(3.2 * len(protocols), 2.4 * len(deltas)),
         squeeze=False,
         sharey=True,
+        layout="constrained",
     )
     for i, d in enumerate(deltas):
         for j, p in enumerate(protocols):
@@ -314,7 +383,10 @@ def plot_backward_traces(
                 ax.set_ylabel("map RMSE (m)")
     axes[0][0].legend(fontsize=7)
     if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+        import textwrap
+
+        # Wrap to the figure's width (about 0.095 in per character at 10 pt).
+        width = max(30, int(3.2 * len(protocols) / 0.095))
+        fig.suptitle("\n".join(textwrap.wrap(title, width)), fontsize=10)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)

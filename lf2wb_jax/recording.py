@@ -639,18 +639,13 @@ def record_env_rollout(
 
 
 def protocol_env(env_cfg: Any, protocol: Any, delta: float, terrain_type: str, seed: int) -> Any:
-    """A Lite3 env on one lane of difficulty `delta` whose episode is the protocol's schedule."""
+    """A Lite3 env on one lane of difficulty `delta` whose episode is the protocol's schedule
+    (`protocols.protocol_env_config`, as evaluation builds it: lanes lengthened to fit)."""
     from envs import lite3
-    from envs import terrain as terrain_lib
+    from lf2wb_jax import protocols
 
-    lane = terrain_lib.single_lane_config(env_cfg.terrain, delta, terrain_type, seed)
-    lane = dataclasses.replace(
-        lane, protocol_forward_s=max(lane.protocol_forward_s, protocol.forward_s)
-    )
-    command = dataclasses.replace(
-        env_cfg.command, t_forward=protocol.forward_s, t_backward=protocol.backward_s
-    )
-    return lite3.Lite3Env(dataclasses.replace(env_cfg, terrain=lane, command=command))
+    env_cfg = protocols.protocol_env_config(env_cfg, protocol, (delta,), (terrain_type,), seed)
+    return lite3.Lite3Env(env_cfg)
 
 
 def record_policy(
@@ -663,11 +658,25 @@ def record_policy(
 ) -> Recording:
     """Roll out a checkpoint's deterministic policy on one lane under a protocol and record it
     (the estimator's map prediction included)."""
-    import jax
-
-    from lf2wb_jax import protocols, train
+    from lf2wb_jax import train
 
     policy = train.load_policy(run_dir, step)
+    return record_loaded_policy(policy, protocol, delta, seed, terrain_type, run_dir=run_dir)
+
+
+def record_loaded_policy(
+    policy: Any,
+    protocol: str | Any = "P1",
+    delta: float = 0.4,
+    seed: int = 0,
+    terrain_type: str = "mixed",
+    run_dir: str | Path | None = None,
+) -> Recording:
+    """`record_policy` for a `train.LoadedPolicy` already in memory (`run_dir` only labels it)."""
+    import jax
+
+    from lf2wb_jax import protocols
+
     proto = protocols.get_protocols([protocol])[0] if isinstance(protocol, str) else protocol
     env = protocol_env(policy.config.env, proto, delta, terrain_type, seed)
 
@@ -684,7 +693,7 @@ def record_policy(
         proto.schedule(env.dt).total_steps,
         metadata={
             "source": "policy",
-            "run_dir": str(run_dir),
+            "run_dir": str(run_dir if run_dir is not None else policy.path),
             "checkpoint_step": int(policy.step),
             "protocol": proto.label,
             "delta": delta,

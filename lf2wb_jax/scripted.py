@@ -1,10 +1,11 @@
 """A scripted walk along a lane: the env's sensors without its physics (the memory benchmark's data).
 
 The base walks forward for `forward_steps` control steps and then backward for `backward_steps`
-along the lane's +x axis, never turning, at sampled speeds, riding at the nominal body height over
-a support surface of the terrain (gaps up to ~1.2 m are bridged, as a jumping robot does), pitching
-with the slope under its feet, with gait bobbing, roll, sway and a little yaw wander. Everything the
-estimator sees is produced by the env's own sensor code on the same height grid:
+along the lane's +x axis, never turning, at sampled speeds (optionally standing still for
+`pause_steps` in between: the pose frozen, the commands zero), riding at the nominal body height
+over a support surface of the terrain (gaps up to ~1.2 m are bridged, as a jumping robot does),
+pitching with the slope under its feet, with gait bobbing, roll, sway and a little yaw wander.
+Everything the estimator sees is produced by the env's own sensor code on the same height grid:
 - depth: `envs.depth.render_depth` + `apply_sensor_model`, refreshed every `update_every` steps
   (10 Hz), with the frame's age in seconds; a refresh is dropped with `latency_prob` (the frame
   then stays one more period, and its age keeps growing);
@@ -30,6 +31,7 @@ from envs import elevation as elevation_lib
 from envs import terrain as terrain_lib
 from envs.constants import NOMINAL_BASE_HEIGHT, NUM_JOINTS
 from envs.lite3 import CommandConfig
+from lf2wb_jax.protocols import BACKWARD, FORWARD, STANDING
 
 PROPRIO_SIZE = 3 + 3 + 3 * NUM_JOINTS + 3
 # Trot: the diagonal pairs FL+HR and FR+HL swing in antiphase (legs in envs.constants.LEGS order).
@@ -105,7 +107,7 @@ class Pose(NamedTuple):
     ang_vel_body: jax.Array  # [T, 3] rad/s
     command: jax.Array  # [T, 3] (vx, vy, yaw rate) command, body frame
     gait_phase: jax.Array  # [T] rad
-    phase: jax.Array  # [T] int32, 0 forward, 1 backward
+    phase: jax.Array  # [T] int32, protocols.FORWARD (0), BACKWARD (1) or STANDING (2)
 
 
 class Episode(NamedTuple):
@@ -159,14 +161,33 @@ def support_heights(
     return jnp.stack(out, axis=-1)
 
 
-def _lowpass(x: jax.Array, x0: jax.Array, alpha: float) -> jax.Array:
-    """First-order filter along axis 0: y_t = y_{t-1} + alpha (x_t - y_{t-1}), y_{-1} = x0."""
+def _lowpass(
+    x: jax.Array, x0: jax.Array, alpha: float, reset: jax.Array | None = None
+) -> jax.Array:
+    """First-order filter along axis 0: y_t = y_{t-1} + alpha (x_t - y_{t-1}), y_{-1} = x0;
+    where `reset` [T] is True, y_{t-1} is taken as 0 (a start from rest)."""
+    reset = jnp.zeros(x.shape[:1], bool) if reset is None else reset
 
-    def f(y: jax.Array, xt: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def f(y: jax.Array, xr: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
+        xt, rt = xr
+        y = jnp.where(rt, jnp.zeros_like(y), y)
         y = y + alpha * (xt - y)
         return y, y
 
-    return jax.lax.scan(f, x0, x)[1]
+    return jax.lax.scan(f, x0, (x, reset))[1]
+
+
+def walk_clock(
+    num_steps: int, forward_steps: int | jax.Array, pause_steps: int | jax.Array = 0
+) -> tuple[jax.Array, jax.Array]:
+    """(walk step [T] int32, standing [T] bool) of each control step: the walk's own clock runs
+    t for t < F, stays at F - 1 during the pause [F, F + P), then runs t - P."""
+    t = jnp.arange(num_steps, dtype=jnp.int32)
+    fwd = jnp.asarray(forward_steps, jnp.int32)
+    pause = jnp.asarray(pause_steps, jnp.int32)
+    standing = (t >= fwd) & (t < fwd + pause)
+    walk = jnp.where(t < fwd, t, jnp.where(standing, fwd - 1, t - pause))
+    return walk, standing
 
 
 def scripted_pose(
@@ -176,24 +197,33 @@ def scripted_pose(
     num_steps: int,
     forward_steps: int | jax.Array,
     cfg: ScriptedConfig,
+    pause_steps: int | jax.Array = 0,
 ) -> Pose:
     """Sample one forward-then-backward walk over `terrain` from `start` (x, y[, z]) facing +x.
 
-    Returns [T = num_steps] poses, backward from step `forward_steps` on (may be traced, so one
-    compilation serves every protocol of the same length); `start` is `envs.terrain.lane_start`.
+    Returns [T = num_steps] poses, backward from step `forward_steps + pause_steps` on (both may
+    be traced, so one compilation serves every protocol of the same length); `start` is
+    `envs.terrain.lane_start`. During the pause [F, F + P) the robot stands: the pose of step F - 1
+    is held (it stops at once; velocities and commands are zero), and the walk then resumes where
+    it stopped, starting the backward phase from rest. With P = 0 the walk is the plain one.
     """
     T, dt = num_steps, cfg.dt
     ks = jax.random.split(key, 8)
+    # The walk is computed on its own clock (which stops while standing) and then read out at
+    # every control step: the path before and after the pause is the walk without the pause.
+    walk, standing = walk_clock(T, forward_steps, pause_steps)
     t = jnp.arange(T, dtype=jnp.float32) * dt
     cmd = cfg.command
     v_f = jax.random.uniform(ks[0], (), minval=cmd.forward_speed[0], maxval=cmd.forward_speed[1])
     v_b = jax.random.uniform(ks[1], (), minval=cmd.backward_speed[0], maxval=cmd.backward_speed[1])
-    phase = (jnp.arange(T) >= forward_steps).astype(jnp.int32)
-    cmd_vx = jnp.where(phase == 0, v_f, -v_b)
+    walk_phase = jnp.where(jnp.arange(T) >= forward_steps, BACKWARD, FORWARD).astype(jnp.int32)
+    cmd_vx = jnp.where(walk_phase == FORWARD, v_f, -v_b)
     wob_phase = jax.random.uniform(ks[2], (4,), maxval=2 * math.pi)
     # The robot tracks its command with a lag and a slow wobble; x integrates the true velocity.
     wobble = 1.0 + cfg.speed_wobble * jnp.sin(2 * math.pi * 0.13 * t + wob_phase[0])
-    vx = _lowpass(cmd_vx * wobble, jnp.zeros(()), dt / (cfg.velocity_tau + dt))
+    # After a pause the backward phase starts from rest, not from the forward speed.
+    from_rest = (jnp.arange(T) == forward_steps) & (jnp.asarray(pause_steps) > 0)
+    vx = _lowpass(cmd_vx * wobble, jnp.zeros(()), dt / (cfg.velocity_tau + dt), from_rest)
     start = jnp.asarray(start, jnp.float32)
     y0 = start[1] + jax.random.uniform(ks[3], (), minval=-1.0, maxval=1.0) * cfg.lateral_offset
     x = start[0] + jnp.cumsum(vx) * dt
@@ -215,8 +245,11 @@ def scripted_pose(
     pitch = jnp.clip(_lowpass(pitch_target, pitch_target[0], alpha), -max_pitch, max_pitch)
     pitch = pitch + jnp.deg2rad(cfg.pitch_wobble_deg) * jnp.sin(2 * gait + wob_phase[3])
     roll = jnp.deg2rad(cfg.roll_wobble_deg) * jnp.sin(gait)
-    rot = _rot_zyx(yaw, pitch, roll)
-    pos = jnp.stack([x, y, z], axis=-1)
+    # Read the walk out at every control step (the identity without a pause).
+    rot = _rot_zyx(yaw, pitch, roll)[walk]
+    pos = jnp.stack([x, y, z], axis=-1)[walk]
+    yaw, gait = yaw[walk], gait[walk]
+    phase = jnp.where(standing, STANDING, walk_phase[walk]).astype(jnp.int32)
 
     # Velocities: central differences of the path (one-sided at the ends), in the body frame.
     vel_world = jnp.gradient(pos, dt, axis=0)
@@ -233,7 +266,8 @@ def scripted_pose(
     ang_vel = jnp.concatenate([w, w[-1:]], axis=0)
     # The env's heading hold: yaw-rate command = gain * (0 - yaw), clipped.
     wz = jnp.clip(-cmd.heading_gain * yaw, -cmd.max_yaw_rate, cmd.max_yaw_rate)
-    command = jnp.stack([cmd_vx, jnp.zeros_like(cmd_vx), wz], axis=-1)
+    command = jnp.stack([cmd_vx[walk], jnp.zeros_like(wz), wz], axis=-1)
+    command = jnp.where(standing[:, None], 0.0, command)  # standing: every command is zero
     return Pose(pos, rot, yaw, vel_body, ang_vel, command, gait, phase)
 
 
@@ -241,15 +275,17 @@ def synthetic_joints(pose: Pose, cfg: ScriptedConfig) -> tuple[jax.Array, jax.Ar
     """A trot whose stride follows the true velocity: (q - q0 [T, 12], dq [T, 12]) in rad, rad/s.
 
     HipY swings by vx / (omega * thigh) (the foot sweeps back at the body speed in stance), HipX by
-    the lateral velocity likewise, and the knee lifts in swing.
+    the lateral velocity likewise, and the knee lifts in swing; a standing robot (phase STANDING)
+    has all four feet down (q = q0).
     """
     omega = 2 * math.pi * cfg.gait_frequency
+    walking = (pose.phase != STANDING).astype(pose.gait_phase.dtype)
     legs = []
     for off in _LEG_PHASE_OFFSETS:
         ph = pose.gait_phase + off
         hip_x = -pose.vel_body[:, 1] / (omega * _THIGH_LENGTH) * jnp.sin(ph)
         hip_y = -pose.vel_body[:, 0] / (omega * _THIGH_LENGTH) * jnp.sin(ph)
-        knee = 0.3 * jnp.maximum(jnp.cos(ph), 0.0)
+        knee = 0.3 * jnp.maximum(jnp.cos(ph), 0.0) * walking
         legs += [hip_x, hip_y, knee]
     q = jnp.stack(legs, axis=-1)
     return q, jnp.gradient(q, cfg.dt, axis=0)
@@ -321,10 +357,12 @@ def scripted_episode(
     num_steps: int,
     forward_steps: int | jax.Array,
     cfg: ScriptedConfig,
+    pause_steps: int | jax.Array = 0,
 ) -> Episode:
-    """One episode of `num_steps` (static) on one lane from `start`: pose, sensors, targets."""
+    """One episode of `num_steps` (static) on one lane from `start`: pose, sensors, targets
+    (standing still for `pause_steps` between the phases, see `scripted_pose`)."""
     k_pose, k_prop, k_depth = jax.random.split(key, 3)
-    pose = scripted_pose(k_pose, terrain, start, num_steps, forward_steps, cfg)
+    pose = scripted_pose(k_pose, terrain, start, num_steps, forward_steps, cfg, pause_steps)
     frames, frame_index, age = depth_stream(k_depth, terrain, pose, cfg)
     return Episode(
         proprio=proprio_signals(k_prop, pose, cfg),

@@ -189,15 +189,37 @@ def _truncate_jsonl(path: Path, keep_up_to: int) -> None:
     """Drop rows after `keep_up_to` (work a resume will redo, so the log has no duplicates)."""
     if not path.exists():
         return
-    rows = [line for line in path.read_text().splitlines() if line.strip()]
-    kept = [r for r in rows if json.loads(r).get("iteration", 0) <= keep_up_to]
-    path.write_text("".join(r + "\n" for r in kept))
+    kept = [r for r in _jsonl_rows(path.read_text()) if r.get("iteration", 0) <= keep_up_to]
+    # Written aside and renamed: a kill or a full disk mid-write leaves the old log whole.
+    _replace_file(path, lambda tmp: tmp.write_text("".join(json.dumps(r) + "\n" for r in kept)))
+
+
+def _jsonl_rows(text: str) -> list[dict[str, Any]]:
+    """The rows of a JSONL text; a torn last line (the process killed mid-write) is dropped."""
+    lines = [line for line in text.splitlines() if line.strip()]
+    rows = []
+    for i, line in enumerate(lines):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i < len(lines) - 1:
+                raise
+    return rows
+
+
+def _replace_file(path: Path, write: Callable[[Path], Any]) -> None:
+    """`write(tmp)` next to `path`, then rename it over `path` (atomic on POSIX)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        write(tmp)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def read_metrics(run_dir: str | Path) -> list[dict[str, float]]:
     """The JSONL scalars of a run, one dict per logged iteration."""
-    path = Path(run_dir) / METRICS_FILE
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return _jsonl_rows((Path(run_dir) / METRICS_FILE).read_text())
 
 
 def check_finite(metrics: dict[str, float], iteration: int) -> None:
@@ -256,37 +278,56 @@ class ResumePoint(NamedTuple):
     compact: bool
 
 
+def _resume_points(run_dir: Path) -> list[ResumePoint]:
+    """The complete checkpoints of a run, newest first; full before compact at one step
+    (bit-exact)."""
+    points = [
+        ResumePoint(run_dir / name, step, compact)
+        for name, compact in ((CHECKPOINT_DIR, False), (COMPACT_DIR, True))
+        for step in ckpt.all_steps(run_dir / name)
+    ]
+    return sorted(points, key=lambda p: (-p.step, p.compact))
+
+
 def _resume_point(run_dir: Path) -> ResumePoint | None:
     """The newest complete checkpoint of a run, full or compact (full wins a tie: bit-exact)."""
-    full = ckpt.latest_step(run_dir / CHECKPOINT_DIR)
-    compact = ckpt.latest_step(run_dir / COMPACT_DIR)
-    if full is None and compact is None:
-        return None
-    if compact is None or (full is not None and full >= compact):
-        return ResumePoint(run_dir / CHECKPOINT_DIR, full, False)
-    return ResumePoint(run_dir / COMPACT_DIR, compact, True)
+    points = _resume_points(run_dir)
+    return points[0] if points else None
 
 
-def _prepare_run_dir(cfg: TrainConfig, run_dir: Path) -> ResumePoint | None:
-    """Check resume / fresh-start rules before anything is compiled; return the resume point."""
-    point = _resume_point(run_dir)
+def _prepare_run_dir(
+    cfg: TrainConfig, run_dir: Path
+) -> tuple[list[ResumePoint], list[ckpt.DamagedCheckpointError]]:
+    """Check resume / fresh-start rules before anything is compiled.
+
+    Returns the checkpoints to try resuming from, newest first (none for a fresh start), the
+    first with its config checked, and the newer ones whose config could not be read.
+    """
+    points = _resume_points(run_dir)
     if cfg.run.resume:
-        if point is None:
+        if not points:
             raise FileNotFoundError(
                 f"--resume: no complete checkpoint in {run_dir / CHECKPOINT_DIR} or "
                 f"{run_dir / COMPACT_DIR}"
             )
-        ckpt.check_config(point.directory, to_dict(cfg), point.step)
-        if point.step >= cfg.run.iterations:
-            print(
-                f"run {run_dir} already has {point.step} >= run.iterations={cfg.run.iterations} "
-                "iterations"
-            )
-        return point
-    if point is not None:
+        damaged = []
+        for i, point in enumerate(points):
+            try:
+                ckpt.check_config(point.directory, to_dict(cfg), point.step)
+            except ckpt.DamagedCheckpointError as err:
+                damaged.append(err)
+                continue
+            if point.step >= cfg.run.iterations:
+                print(
+                    f"run {run_dir} already has {point.step} >= "
+                    f"run.iterations={cfg.run.iterations} iterations"
+                )
+            return points[i:], damaged
+        raise _none_restores(run_dir, damaged, "--resume: ")
+    if points:
         raise FileExistsError(
-            f"{run_dir} already holds checkpoints (latest step {point.step}): pass --resume to "
-            "continue it, or a new --run-dir"
+            f"{run_dir} already holds checkpoints (latest step {points[0].step}): pass --resume "
+            "to continue it, or a new --run-dir"
         )
     if cfg.run.init_from is not None:
         source = Path(cfg.run.init_from)
@@ -295,7 +336,31 @@ def _prepare_run_dir(cfg: TrainConfig, run_dir: Path) -> ResumePoint | None:
         directory, step = _find_checkpoint_dir(source)
         if (step if step is not None else ckpt.latest_step(directory)) is None:
             raise FileNotFoundError(f"--init-from: no complete checkpoint in {directory}")
-    return None
+    return [], []
+
+
+def _none_restores(
+    where: Path, damaged: list[ckpt.DamagedCheckpointError], prefix: str = ""
+) -> ckpt.DamagedCheckpointError:
+    """One error for "every checkpoint of `where` is damaged", with the newest's reason."""
+    text = str(damaged[0])
+    if len(damaged) > 1:
+        text = f"none of the {len(damaged)} checkpoints in {where} can be read; the newest: {text}"
+    error = ckpt.DamagedCheckpointError(prefix + text)
+    error.__cause__ = damaged[0].__cause__  # a JSON error naming its file stays the root cause
+    return error
+
+
+def _report_skipped(
+    damaged: list[ckpt.DamagedCheckpointError], now: Path, move_aside: bool = False
+) -> None:
+    """One line on stderr per damaged checkpoint passed over for the older `now`; with
+    `move_aside` each is renamed out of the way of the resumed run's saves of its step."""
+    for err in damaged:
+        moved = ""
+        if move_aside and err.path is not None:
+            moved = f" (moved to {ckpt.move_aside(err.path).name})"
+        print(f"skipped: {err}{moved}; using {now} instead", file=sys.stderr, flush=True)
 
 
 def train(
@@ -313,36 +378,27 @@ def train(
     """
     t_call = time.perf_counter()
     run_dir = resolve_run_dir(cfg)
-    point = _prepare_run_dir(cfg, run_dir)
+    points, damaged = _prepare_run_dir(cfg, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     main = is_main_process()
     if main:
-        save_config(cfg, run_dir / CONFIG_FILE, preset)
+        # Written aside and renamed: a kill or a full disk never leaves a torn config.json.
+        _replace_file(run_dir / CONFIG_FILE, lambda tmp: save_config(cfg, tmp, preset))
         print(f"run directory: {run_dir}", flush=True)
     trainer = trainer if trainer is not None else build_trainer(cfg)
     if ckpt.config_differences(to_dict(trainer.cfg), to_dict(cfg)):
         raise ValueError("train(): `trainer` was built from a different config")
 
     key = jax.random.PRNGKey(cfg.run.seed)
-    if point is None:
+    if not points:
         state = trainer.init(key)
         start = 0
         if cfg.run.init_from is not None:
             state = warm_start(state, cfg.run.init_from)
             if main:
                 print(f"initialised parameters and normaliser from {cfg.run.init_from}")
-    elif point.compact:
-        state, start = _restore_compact(trainer, cfg, key, point)
-        if main:
-            print(
-                f"resuming from the compact checkpoint {point.directory / str(start)}: env states "
-                "re-initialised on the saved lanes (not bit-exact)"
-            )
     else:
-        state, start = ckpt.restore(
-            point.directory, _state_target(trainer, key), to_dict(cfg), point.step
-        )
-        state = ppo.TrainState(*state) if not isinstance(state, ppo.TrainState) else state
+        state, start = _restore_newest(trainer, cfg, key, run_dir, points, damaged)
 
     if main and "update" not in trainer.compiled:
         print(f"compiling the update ({_COMPILE_HINT})", flush=True)
@@ -352,16 +408,15 @@ def train(
     total = cfg.run.iterations
     end = total if stop_after is None else min(total, start + stop_after)
     budget_s = None if cfg.run.time_budget_min is None else 60.0 * cfg.run.time_budget_min
-    manager = ckpt.open_manager(run_dir / CHECKPOINT_DIR, cfg.run.keep_checkpoints)
-    compact_manager = ckpt.open_manager(run_dir / COMPACT_DIR, cfg.run.keep_checkpoints)
     log = MetricsLog(run_dir, cfg.run.tensorboard, start)
+    checkpoints = _Checkpoints(run_dir, cfg, saved=start if points else None)
     bar = _progress(cfg, start, total)
     steps_per_iter = cfg.env_steps_per_iteration
-    saved = start if point is not None else None
     last: dict[str, float] = {}
     wall0 = time.perf_counter()
     try:
-        with _sigterm_as_interrupt():
+        # Orbax's logging held: a failed save is raised to `checkpoints` and reported in one line.
+        with _sigterm_as_interrupt(), ckpt.quiet_logs():
             it = start
             while it < end:
                 t = time.perf_counter()
@@ -382,6 +437,7 @@ def train(
                 )
                 if scalars.get("episode/count", 0.0) > 0:
                     last = scalars
+                checkpoints.finish()  # before this iteration is logged (see `_Checkpoints`)
                 if it % cfg.run.log_every == 0 or it == end:
                     log.write(scalars)
                 if time_budget_s is not None and time.perf_counter() - wall0 >= time_budget_s:
@@ -389,37 +445,101 @@ def train(
                 if budget_s is not None and time.perf_counter() - t_call >= budget_s:
                     end = it
                 if it % cfg.run.checkpoint_every == 0 or it == total or it == end:
-                    ckpt.save(manager, it, state, to_dict(cfg), policy=_policy_tree(state))
-                    ckpt.save_compact(compact_manager, it, compact_tree(state), to_dict(cfg))
-                    saved = it
+                    checkpoints.start(it, state)
                 _show(bar, scalars, last)
+            checkpoints.finish()
     except TrainingDiverged as err:
-        where = f"step {saved}" if saved is not None else "none yet"
-        raise TrainingDiverged(
-            f"{err}; last good checkpoint: {where} in {run_dir / CHECKPOINT_DIR}"
-        ) from None
+        where = checkpoints.settle()
+        raise TrainingDiverged(f"{err}; last good checkpoint: {where}") from None
     except KeyboardInterrupt:
+        where = checkpoints.settle()
         print(
-            f"\ninterrupted: the last complete checkpoint (step {saved}) is in {run_dir / CHECKPOINT_DIR};"
-            " continue with --resume",
+            f"\ninterrupted: the last complete checkpoint is {where}; continue with --resume",
             file=sys.stderr,
         )
         raise
     finally:
-        for m in (manager, compact_manager):
-            m.wait_until_finished()
-            m.close()
+        checkpoints.close()
         log.close()
         if bar is not None:
             bar.close()
-    if main and saved is not None:
-        _print_outputs(run_dir, saved)
+    if main and checkpoints.saved is not None:
+        _print_outputs(run_dir, checkpoints.saved)
     return run_dir
 
 
+class _Checkpoints:
+    """The run's two checkpoint managers (full and compact), saving side by side.
+
+    A save runs in the background while the next update computes, and is waited for before
+    that update is logged: whenever the process dies, a complete checkpoint at most
+    `checkpoint_every` logged iterations old is on disk. A save that fails (a full disk, a
+    read-only directory) is one CheckpointWriteError line; the previous checkpoints stay.
+    """
+
+    def __init__(self, run_dir: Path, cfg: TrainConfig, saved: int | None) -> None:
+        self.run_dir, self.cfg = run_dir, cfg
+        self.dirs = (run_dir / CHECKPOINT_DIR, run_dir / COMPACT_DIR)
+        self.managers = [ckpt.open_manager(d, cfg.run.keep_checkpoints) for d in self.dirs]
+        self.saved = saved  # the newest step complete on disk (both kinds)
+        self.pending: int | None = None  # the step being written
+
+    def start(self, step: int, state: ppo.TrainState) -> None:
+        """Start writing both kinds of checkpoint of `state` as `step`."""
+        self.finish()
+        config = to_dict(self.cfg)
+        try:
+            ckpt.save(self.managers[0], step, state, config, policy=_policy_tree(state))
+            ckpt.save_compact(self.managers[1], step, compact_tree(state), config)
+        except Exception as err:  # Orbax's, TensorStore's or the OS's: one line either way
+            raise self._failed(step, err) from None
+        self.pending = step
+
+    def finish(self) -> None:
+        """Wait until the save in progress (if any) is complete on disk."""
+        if self.pending is None:
+            return
+        step, self.pending = self.pending, None
+        try:
+            for manager in self.managers:
+                manager.wait_until_finished()
+        except Exception as err:
+            raise self._failed(step, err) from None
+        # Orbax can log rather than raise a failed commit (`_finalize_checkpoint`): check that the
+        # step directories were renamed into place.
+        missing = [d / str(step) for d in self.dirs if not (d / str(step)).is_dir()]
+        if missing and is_main_process():
+            raise self._failed(step, f"{missing[0]} was not finalised")
+        self.saved = step
+
+    def settle(self) -> str:
+        """Finish the save in progress (its failure held back); where the newest complete one is."""
+        with contextlib.suppress(ckpt.CheckpointWriteError), ckpt.quiet_logs():
+            self.finish()
+        if self.saved is None:
+            return "none yet"
+        return f"step {self.saved} in {self.dirs[0]}"
+
+    def close(self) -> None:
+        """Close both managers (a failed save was reported already: not raised again here)."""
+        with ckpt.quiet_logs():
+            for manager in self.managers:
+                with contextlib.suppress(Exception):
+                    manager.close()
+
+    def _failed(self, step: int, err: BaseException | str) -> ckpt.CheckpointWriteError:
+        reason = err if isinstance(err, str) else ckpt.one_line(err)
+        last = "none was complete yet"
+        if self.saved is not None:
+            last = f"the last complete one, step {self.saved}, is intact"
+        return ckpt.CheckpointWriteError(
+            f"could not save checkpoint {step} in {self.run_dir}: {reason}; {last}"
+        )
+
+
 _COMPILE_HINT = (
-    "first run: about 70 s for the paper preset on an H100, under a minute for the tiny preset "
-    "on a CPU; seconds when JAX's compilation cache already holds it"
+    "first run: about 1 min for the paper preset on an H100 (56 s measured), under a minute for "
+    "the tiny preset on a CPU; seconds when JAX's compilation cache already holds it"
 )
 
 
@@ -508,6 +628,47 @@ def _restore_compact(
     return state, step
 
 
+def _restore_newest(
+    trainer: Trainer,
+    cfg: TrainConfig,
+    key: jax.Array,
+    run_dir: Path,
+    points: list[ResumePoint],
+    damaged: list[ckpt.DamagedCheckpointError],
+) -> tuple[ppo.TrainState, int]:
+    """The TrainState of the newest of `points` that restores, and its step.
+
+    `points[0]` had its config checked already; `damaged` are newer ones found unreadable.
+    Each damaged checkpoint is reported in one line before the resume is announced.
+    """
+    damaged = list(damaged)
+    for i, point in enumerate(points):
+        where = point.directory / str(point.step)
+        try:
+            if i > 0:
+                ckpt.check_config(point.directory, to_dict(cfg), point.step)
+            if point.compact:
+                state, start = _restore_compact(trainer, cfg, key, point)
+            else:
+                target = _state_target(trainer, key)
+                state, start = ckpt.restore(point.directory, target, step=point.step)
+        except ckpt.DamagedCheckpointError as err:
+            damaged.append(err)
+            continue
+        if is_main_process():
+            _report_skipped(damaged, where, move_aside=True)
+            if point.compact:
+                print(
+                    f"resuming from the compact checkpoint {where}: env states re-initialised on "
+                    "the saved lanes (not bit-exact)",
+                    flush=True,
+                )
+            else:
+                print(f"resuming from the checkpoint {where} (bit-exact)", flush=True)
+        return ppo.TrainState(*state) if not isinstance(state, ppo.TrainState) else state, start
+    raise _none_restores(run_dir, damaged, "--resume: ")
+
+
 def _keyed_leaves(tree: Any) -> dict[str, Any]:
     return {
         jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
@@ -543,8 +704,7 @@ def warm_start(state: ppo.TrainState, source: str | Path) -> ppo.TrainState:
     The source's config may differ (env, curriculum, PPO schedule) as long as the networks have
     the same parameter shapes; optimiser, learning rate, envs and iteration stay `state`'s.
     """
-    directory, step = _find_checkpoint_dir(Path(source))
-    tree = ckpt.restore_policy(directory, step)
+    _, tree, _, _ = _read_policy(Path(source), None)
     params = _match_tree(state.params, tree["params"], "params", str(source))
     norm = tree["normaliser"]
     normaliser = NormaliserState(
@@ -642,17 +802,60 @@ def _find_checkpoint_dir(path: Path) -> tuple[Path, int | None]:
     return path, None
 
 
+def _policy_candidates(path: Path, step: int | None) -> list[tuple[Path, int]]:
+    """(checkpoint directory, step) to load a policy from, newest first: the one named by
+    `step` or a step dir, else every complete checkpoint under `path`."""
+    directory, path_step = _find_checkpoint_dir(path)
+    step = step if step is not None else path_step
+    if step is not None:
+        return [(directory, step)]
+    if (path / CHECKPOINT_DIR).is_dir() or (path / COMPACT_DIR).is_dir():
+        return [(p.directory, p.step) for p in _resume_points(path)]
+    return [(directory, s) for s in ckpt.all_steps(directory)]
+
+
+def _read_policy(path: Path, step: int | None) -> tuple[TrainConfig, Any, Path, int]:
+    """(config, policy tree, checkpoint directory, step) of the newest checkpoint under
+    `path` that reads; a damaged one is passed over with one line on stderr."""
+    candidates = _policy_candidates(path, step)
+    if not candidates:
+        directory, _ = _find_checkpoint_dir(path)
+        raise FileNotFoundError(f"no complete checkpoint in {directory}")
+    damaged = []
+    for directory, s in candidates:
+        try:
+            cfg = _config_of(ckpt.read_config(directory, s)[0], directory, s)
+            tree = ckpt.restore_policy(directory, s)
+        except ckpt.DamagedCheckpointError as err:
+            damaged.append(err)
+            continue
+        _report_skipped(damaged, directory / str(s))
+        return cfg, tree, directory, s
+    raise _none_restores(path, damaged)
+
+
+def _config_of(cfg_dict: dict, directory: Path, step: int) -> TrainConfig:
+    """The TrainConfig a checkpoint's config describes; DamagedCheckpointError if none."""
+    try:
+        return from_dict(TrainConfig, cfg_dict)
+    except (TypeError, ValueError, KeyError) as err:
+        where = directory / str(step)
+        raise ckpt.DamagedCheckpointError(
+            f"checkpoint {where} is damaged: its config "
+            f"{where / ckpt.CONFIG_ITEM / ckpt.CONFIG_FILENAME} is not a training config "
+            f"({' '.join(str(err).split())})",
+            where,
+        ) from None
+
+
 def load_policy(path: str | Path, step: int | None = None) -> LoadedPolicy:
     """Load config, parameters and normaliser from a run dir / checkpoint dir / step dir.
 
     Only the small "policy" item (or a compact checkpoint's parameters) is read, no env state;
-    nothing is compiled.
+    nothing is compiled. Without a step, a damaged newest checkpoint is passed over (one line
+    on stderr) for the newest one that reads; DamagedCheckpointError (one line) if none does.
     """
-    ckpt_dir, path_step = _find_checkpoint_dir(Path(path))
-    step = step if step is not None else path_step
-    cfg_dict, step = ckpt.read_config(ckpt_dir, step)
-    cfg = from_dict(TrainConfig, cfg_dict)
-    tree = ckpt.restore_policy(ckpt_dir, step)
+    cfg, tree, ckpt_dir, step = _read_policy(Path(path), step)
     normaliser = NormaliserState(
         count=jnp.asarray(tree["normaliser"]["count"]),
         mean=jax.tree.map(jnp.asarray, tree["normaliser"]["mean"]),
@@ -688,8 +891,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     except (ValueError, FileNotFoundError, FileExistsError, ckpt.ConfigMismatchError) as err:
         print(f"train.py: error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
-    except TrainingDiverged as err:
-        print(f"train.py: stopped: {err}", file=sys.stderr)
+    except (TrainingDiverged, OSError) as err:  # OSError: a save failed, a full disk, ...
+        print(f"train.py: stopped: {' '.join(str(err).split())}", file=sys.stderr)
         raise SystemExit(1) from None
     except KeyboardInterrupt:
         raise SystemExit(130) from None

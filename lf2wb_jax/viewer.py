@@ -3,6 +3,7 @@
     python -m lf2wb_jax.viewer RUN_DIR [--protocol P1 --delta 0.4]   # roll out a checkpoint's policy
     python -m lf2wb_jax.viewer --replay rollout.npz                  # serve a saved recording
     python -m lf2wb_jax.viewer                                       # scripted walk, no checkpoint
+    ... --host 0.0.0.0           serve to the network, not only this machine (the default)
     ... --record rollout.npz     save the rollout (replay later without an accelerator)
     ... --export rollout.html    standalone HTML (or rollout.viser) of the whole timeline
 
@@ -13,6 +14,7 @@ poses, point clouds and images inside `server.atomic()`, so a browser never draw
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import socket
 import threading
 import time
@@ -25,7 +27,8 @@ import numpy as np
 import tyro
 import viser
 
-from lf2wb_jax.recording import Recording, load_recording
+from lf2wb_jax import cli
+from lf2wb_jax.recording import Recording, RecordingError, load_recording
 
 # The env's camera looks along its +x with y left and z up; viser's frustums follow OpenCV
 # (z forward, x right, y down). Columns: the OpenCV axes written in the env camera's frame.
@@ -34,6 +37,7 @@ MAP_ERROR_SCALE = 0.3  # metres of |prediction - truth| drawn as full red
 _TERRAIN_RGB = (196, 178, 150)
 LIGHTING = ("environment", "simple")
 _TRUTH_RGB = (235, 235, 235)
+PROG = "python -m lf2wb_jax.viewer"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -399,16 +403,45 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+DEFAULT_HOST = "127.0.0.1"  # loopback: only this machine can connect unless --host says otherwise
+
+
+def is_loopback(host: str) -> bool:
+    """Whether binding `host` (an IP address or name) accepts connections from this machine only."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def address_lines(host: str, port: int) -> list[str]:
+    """What `serve` prints: the URL to open, and how to reach it from elsewhere (or that it can)."""
+    if is_loopback(host):
+        return [
+            f"lf2wb_jax viewer: http://{host}:{port}",
+            f"  bound to {host}: only this machine can open it. From another machine: "
+            f"ssh -L {port}:localhost:{port} THIS_HOST, or restart with --host 0.0.0.0 to expose "
+            "it to every network this machine is on (anyone who can reach the port can watch).",
+        ]
+    shown = socket.gethostname() if host in ("0.0.0.0", "::") else host
+    return [
+        f"lf2wb_jax viewer: http://{shown}:{port}",
+        f"  bound to {host}: exposed to the network, anyone who can reach port {port} can watch "
+        f"(--host {DEFAULT_HOST}, the default, keeps it to this machine).",
+    ]
+
+
 def serve(
-    rec: Recording, host: str = "127.0.0.1", port: int = 8080, lighting: str = "environment"
+    rec: Recording, host: str = DEFAULT_HOST, port: int = 8080, lighting: str = "environment"
 ) -> tuple[viser.ViserServer, RolloutScene]:
     """Start a viser server on host:port showing `rec`; returns (server, scene). Prints the address."""
     server = viser.ViserServer(host=host, port=port, label="lf2wb_jax rollout", verbose=False)
     scene = RolloutScene(server, rec, lighting)
-    print(
-        f"lf2wb_jax viewer: http://{host}:{server.get_port()}  ({rec.num_frames} frames)",
-        flush=True,
-    )
+    lines = address_lines(host, server.get_port())
+    lines[0] += f"  ({rec.num_frames} frames; Ctrl-C stops it)"
+    print("\n".join(lines), flush=True)
     return server, scene
 
 
@@ -448,8 +481,8 @@ def export(rec: Recording, path: str | Path, stride: int = 1) -> Path:
 class ViewerArgs:
     """Serve a rollout in the browser: a checkpoint's policy, a saved recording or a scripted walk."""
 
-    run_dir: Annotated[Path | None, tyro.conf.Positional] = None
-    """Training run directory whose latest checkpoint's policy is rolled out."""
+    run_dir: Annotated[Path | None, tyro.conf.Positional, tyro.conf.arg(metavar="[RUN_DIR]")] = None
+    """Training run directory whose latest checkpoint's policy is rolled out (none: a scripted walk)."""
     replay: Path | None = None
     """Serve this saved recording (.npz) instead of rolling anything out."""
     record: Path | None = None
@@ -463,12 +496,14 @@ class ViewerArgs:
     terrain_type: str = "mixed"
     """Lane type (envs.terrain.TERRAIN_TYPES: flat, steps, stairs, gaps, mixed, offset_gaps)."""
     seed: int = 0
-    host: str = "127.0.0.1"
+    """Seed of the lane and of the episode (randomised physics, start pose)."""
+    host: str = DEFAULT_HOST
+    """Interface to bind: 127.0.0.1 lets only this machine connect; 0.0.0.0 exposes it to the network."""
     port: int = 8080
     """TCP port to serve on (viser's default 8080)."""
     lighting: str = "environment"
     """'environment' (viser's HDR map) or 'simple' (two lights: fast in a browser without GPU)."""
-    no_serve: bool = False
+    no_serve: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     """Write --record/--export and exit without serving."""
 
     def __post_init__(self) -> None:
@@ -476,6 +511,8 @@ class ViewerArgs:
             raise ValueError(f"replay={self.replay} and run_dir={self.run_dir}: give one, not both")
         if not 0.0 <= self.delta <= 1.0:
             raise ValueError(f"delta must be in [0, 1], got {self.delta}")
+        if not self.host:
+            raise ValueError("host must be an interface address such as 127.0.0.1, got ''")
         if not 0 < self.port < 65536:
             raise ValueError(f"port must be in 1..65535, got {self.port}")
         if self.lighting not in LIGHTING:
@@ -499,9 +536,30 @@ def make_recording(args: ViewerArgs) -> Recording:
     return recording.record_scripted(args.protocol, args.delta, args.seed, args.terrain_type)
 
 
+def _cli_recording(args: ViewerArgs) -> Recording:
+    """`make_recording` at the command line's edge: a recording or checkpoint that cannot be
+    loaded is one line on stderr and exit code 2."""
+    if args.replay is not None:
+        try:
+            return load_recording(args.replay)
+        except RecordingError as err:
+            cli.fail("viewer", str(err))
+    from lf2wb_jax.jax_setup import enable_compilation_cache
+
+    enable_compilation_cache()  # a second look at the same run compiles nothing
+    if args.run_dir is None:
+        return make_recording(args)
+    from lf2wb_jax import recording
+
+    policy = cli.load_policy_or_exit("viewer", args.run_dir)
+    return recording.record_loaded_policy(
+        policy, args.protocol, args.delta, args.seed, args.terrain_type, run_dir=args.run_dir
+    )
+
+
 def main(args: ViewerArgs) -> None:
     """Build or load the recording, save/export it if asked, and serve it until Ctrl-C."""
-    rec = make_recording(args)
+    rec = _cli_recording(args)
     if args.record is not None:
         print(f"recording saved to {rec.save(args.record)}")
     if args.export is not None:
@@ -518,4 +576,4 @@ def main(args: ViewerArgs) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(ViewerArgs))
+    main(tyro.cli(ViewerArgs, prog=PROG))

@@ -50,11 +50,12 @@ print(f"size={SIZE}  device={nb.device_label()}  outputs in {OUT}")
 # %% [markdown]
 # ## Configuration
 #
-# `full`: the benchmark's GPU preset (900 training windows per backbone, 32 evaluation lanes),
-# forward phases of 10, 20, 30 and 60 s. `tiny`: the benchmark's CPU preset, whose durations are
-# scaled by 0.1 (1, 2, 3 and 6 s forward), two lanes. The evaluation lanes are the same for every
-# duration and every backbone, at one difficulty; each walk has the same speeds for every
-# duration (same keys), so the forward duration is the only thing that changes.
+# `full`: the benchmark's GPU preset (its training windows and seeds per backbone, 32 evaluation
+# lanes), forward phases of 10, 20, 30 and 60 s; figures and tables also go to docs/. `tiny`: the
+# benchmark's CPU preset, whose durations are scaled by 0.1 (1, 2, 3 and 6 s forward), two lanes.
+# The evaluation lanes are the same for every duration and every backbone, at one difficulty;
+# each walk has the same speeds for every duration (same keys), so the forward duration is the
+# only thing that changes.
 
 # %%
 BACKBONES = ("deltanet", "gated_deltanet", "linear_attention")
@@ -62,7 +63,8 @@ FORWARD_S = (10.0, 20.0, 30.0, 60.0)  # before the size's time scale
 DELTA = 0.6
 
 base = mb.full_config() if SIZE == "full" else mb.tiny_config()
-cfg = dataclasses.replace(base, backbones=BACKBONES)
+# (render_batch bounds the ray-casting memory of the 120 s walks; it does not change training)
+cfg = dataclasses.replace(base, backbones=BACKBONES, render_batch=min(base.render_batch, 8))
 dt = cfg.walk.dt
 durations = [round(f * cfg.time_scale, 6) for f in FORWARD_S]
 schedules = [P.Protocol(f"F{f:g}", f, f).schedule(dt) for f in durations]
@@ -85,7 +87,8 @@ nb.markdown(
             ["forward = backward durations (s)", ", ".join(f"{f:g}" for f in durations)],
             [
                 "training",
-                f"{cfg.updates} windows of K={cfg.window}, {cfg.train_protocol().label} episodes",
+                f"{cfg.updates} windows of K={cfg.window}, {cfg.train_protocol().label} episodes, "
+                f"seeds {', '.join(str(s) for s in cfg.training_seeds())}",
             ],
             [
                 "evaluation",
@@ -98,23 +101,16 @@ nb.markdown(
 # %% [markdown]
 # ## Train the three estimators
 #
-# Exactly as the benchmark trains them (`memory_bench.train_backbone`): the same rendered
-# episodes, streams and seeds for every backbone.
+# Exactly as the benchmark trains them (`memory_bench.get_trained`): the same rendered episodes,
+# streams and seeds for every backbone. Where notebook 01 already trained a backbone with the
+# same settings (its estimators are kept in `nb.trained_dir(SIZE)`), they are loaded instead:
+# the same estimators, not a new training.
 
 # %%
-train_data = mb.render_episodes(
-    mb.train_lanes_for(cfg),
-    cfg.train_protocol().schedule(dt),
-    cfg.walk,
-    jax.random.PRNGKey(cfg.seed + 1),
-    cfg.render_batch,
-)
-trained = {}
-for kind in BACKBONES:
-    trained[kind] = mb.train_backbone(kind, cfg, train_data, log=lambda s: None)
-    print(f"{kind:17s} {trained[kind].params_backbone} backbone parameters, "
-          f"last training map RMSE {trained[kind].final_loss:.3f} m, {trained[kind].seconds:.0f} s")  # fmt: skip
-del train_data
+trained = {tr.kind: tr for tr in mb.get_trained(cfg, BACKBONES, nb.trained_dir(SIZE), log=print)}
+for kind, tr in trained.items():
+    print(f"{kind:17s} {tr.params_backbone} backbone parameters, {len(tr.seeds)} seeds, last "
+          f"training map RMSE {' '.join(f'{v:.3f}' for v in tr.final_loss)} m")  # fmt: skip
 
 # %% [markdown]
 # ## Walk forward for longer and longer
@@ -128,8 +124,11 @@ n = cfg.eval_lanes
 types = [cfg.terrain_types[i % len(cfg.terrain_types)] for i in range(n)]
 lanes = mb.make_lanes(eval_terrain, [DELTA] * n, types, [20_000_000 + i for i in range(n)])
 longest = max(s.total_steps for s in schedules)
-evaluators = {k: mb.make_evaluator(tr, cfg.window) for k, tr in trained.items()}
-results = {}  # (backbone, forward_s) -> dict(age [N, T_b], rmse [N, T], forward_steps)
+every = cfg.walk.camera.update_every
+evaluators = {
+    k: mb.make_evaluator(tr, cfg.window, every, cfg.map_target_clip) for k, tr in trained.items()
+}
+results = {}  # (backbone, forward_s) -> dict(age [N, T_b], rmse [S, N, T], forward_steps)
 for f, sched in zip(durations, schedules, strict=True):
     ep = mb.render_episodes(
         lanes,
@@ -142,7 +141,7 @@ for f, sched in zip(durations, schedules, strict=True):
     x = np.asarray(ep.pose.pos[:, : sched.total_steps, 0])
     age = nb.time_since_seen(x, sched.forward_steps, dt)
     for kind, evaluate in evaluators.items():
-        rmse = evaluate(ep, sched.total_steps)
+        rmse = mb.step_rmse(evaluate(ep, sched.total_steps))  # [S, N, T]
         results[(kind, f)] = {"age": age, "rmse": rmse, "forward_steps": sched.forward_steps}
     print(f"forward {f:g} s: walked {np.mean(x[:, sched.forward_steps - 1] - x[:, 0]):.1f} m forward, "
           f"{np.mean(x[:, sched.forward_steps - 1] - x[:, -1]):.1f} m back")  # fmt: skip
@@ -153,8 +152,8 @@ for f, sched in zip(durations, schedules, strict=True):
 #
 # For each backward step, "age" is the time since the robot last stood at that lane position
 # while walking forward (`_common.time_since_seen`; the camera saw the patch a little earlier
-# still, so this is a lower bound). Per-step RMSE is pooled in age bins. The dotted lines are each
-# backbone's forward-phase error: what it achieves while it can see.
+# still, so this is a lower bound). Per-step RMSE is pooled in age bins over every lane and seed.
+# The dotted lines are each backbone's forward-phase error: what it achieves while it can see.
 
 # %%
 colors = {k: f"C{i}" for i, k in enumerate(BACKBONES)}
@@ -166,10 +165,11 @@ for j, f in enumerate(durations):
         r = results[(kind, f)]
         fs = r["forward_steps"]
         edges = np.linspace(0.0, 2 * f, 17)  # ages run from 0 to about 2 T_f
-        centres, pooled, count = nb.binned_rmse(r["age"], r["rmse"][:, fs:], edges)
+        back = r["rmse"][:, :, fs:]
+        centres, pooled, count = nb.binned_rmse(np.broadcast_to(r["age"], back.shape), back, edges)
         binned[(kind, f)] = (centres, pooled, count)
         ax.plot(centres, pooled, color=colors[kind], marker="o", ms=2.5, lw=1.2, label=kind)
-        ax.axhline(P.pooled_rmse(r["rmse"][:, :fs]), color=colors[kind], ls=":", lw=0.9)
+        ax.axhline(P.pooled_rmse(r["rmse"][:, :, :fs]), color=colors[kind], ls=":", lw=0.9)
     ax.set_title(f"forward {f:g} s → back {f:g} s", fontsize=8)
     ax.set_xlabel("time since terrain was seen (s)")
     ax.set_xlim(0, 2 * f)
@@ -180,13 +180,15 @@ fig.suptitle(
     f"Read-out error vs age of the memory, δ={DELTA} ({SIZE}, {nb.device_label()})", fontsize=9
 )
 nb.show(fig, OUT / "rmse_vs_age.png")
+nb.publish(OUT / "rmse_vs_age.png", "nb02_rmse_vs_age.png", SIZE)
 
 # %% [markdown]
 # ## Overload: backward error as the forward phase grows
 #
-# Pooled backward-phase RMSE per duration (solid) against the forward-phase RMSE (dotted). A
-# backbone whose memory overloads gets worse with every extra second of forward walking even
-# though each lane position is revisited just as soon after the turn.
+# Pooled backward-phase RMSE per duration (solid, error bars: standard deviation over seeds)
+# against the forward-phase RMSE (dotted). A backbone whose memory overloads gets worse with every
+# extra second of forward walking even though each lane position is revisited just as soon after
+# the turn.
 
 # %%
 fig, axes = nb.figure(1, 2, width=3.8, height=2.8)
@@ -197,13 +199,16 @@ for kind in BACKBONES:
     for f in durations:
         r = results[(kind, f)]
         fs = r["forward_steps"]
-        back.append(nb.mean_and_sem(nb.lane_rmse(r["rmse"][:, fs:])))
-        fwd.append(P.pooled_rmse(r["rmse"][:, :fs]))
+        per_seed = np.array([P.pooled_rmse(x[:, fs:]) for x in r["rmse"]])
+        std = float(per_seed.std(ddof=1)) if per_seed.size > 1 else float("nan")
+        back.append((float(per_seed.mean()), std))
+        fwd.append(P.pooled_rmse(r["rmse"][:, :, :fs]))
         # Recently seen terrain only (age below 20% of the forward phase): overload, not forgetting.
-        recent = r["age"] < 0.2 * f
+        recent = np.broadcast_to(r["age"] < 0.2 * f, r["rmse"][:, :, fs:].shape)
         summary[(kind, f)] = {
-            "backward": P.pooled_rmse(r["rmse"][:, fs:]),
-            "recent": P.pooled_rmse(r["rmse"][:, fs:], recent),
+            "backward": back[-1][0],
+            "backward_std": std,
+            "recent": P.pooled_rmse(r["rmse"][:, :, fs:], recent),
             "forward": fwd[-1],
         }
     axes[0, 0].errorbar(
@@ -221,15 +226,21 @@ for ax in axes[0]:
     ax.grid(alpha=0.3)
 axes[0, 0].legend(fontsize=7)
 nb.show(fig, OUT / "rmse_vs_forward_duration.png")
+nb.publish(OUT / "rmse_vs_forward_duration.png", "nb02_rmse_vs_forward_duration.png", SIZE)
 
 rows = [
-    [kind, f"{f:g}", f"{s['forward']:.3f}", f"{s['backward']:.3f}", f"{s['recent']:.3f}"]
+    [kind, f"{f:g}", f"{s['forward']:.3f}", f"{s['backward']:.3f} ± {s['backward_std']:.3f}",
+     f"{s['recent']:.3f}"]
     for (kind, f), s in summary.items()
-]
+]  # fmt: skip
 table = nb.markdown_table(
-    ["backbone", "T_f (s)", "forward RMSE", "backward RMSE", "backward, recent"], rows
+    ["backbone", "T_f (s)", "forward RMSE", "backward RMSE (± seeds' std)", "backward, recent"],
+    rows,
 )
-(OUT / "summary.md").write_text(f"Device: {nb.device_label()}, δ={DELTA}, {n} lanes.\n\n{table}\n")
+(OUT / "summary.md").write_text(
+    f"Device: {nb.device_label()}, δ={DELTA}, {n} lanes, {cfg.seeds} seeds.\n\n{table}\n"
+)
+nb.publish(OUT / "summary.md", "nb02_summary.md", SIZE)
 nb.markdown(table)
 
 # %% [markdown]
@@ -254,7 +265,8 @@ f_short, f_long = durations[0], durations[-1]
 lines = []
 if SIZE == "tiny":
     lines.append(
-        f"*Tiny run ({cfg.updates} training windows, {n} lanes): a plumbing check, not evidence.*\n"
+        f"*Tiny run ({cfg.updates} training windows, {n} lanes, {cfg.seeds} seeds): a plumbing "
+        "check, not evidence.*\n"
     )
 for kind in BACKBONES:
     slope = forgetting_slope(kind, f_long)
@@ -285,4 +297,5 @@ lines.append(
 )
 discussion = "\n".join(lines)
 (OUT / "discussion.md").write_text(discussion + "\n")
+nb.publish(OUT / "discussion.md", "nb02_discussion.md", SIZE)
 nb.markdown(discussion)

@@ -100,8 +100,9 @@ for kind in KINDS:
             print(f"  {kind} horizon {h}: not measured ({str(err).splitlines()[0][:160]})")
             continue
         mib = float("nan") if stats["bytes"] is None else stats["bytes"] / 2**20
-        costs[(kind, h)] = (stats["ms"], mib, stats["state"])
-        print(f"{kind:17s} horizon {h:4d}: {stats['ms']:8.2f} ms  peak {mib:8.1f} MiB  "
+        ms = float("nan") if stats["ms"] is None else stats["ms"]  # None: compiled, OOM at run
+        costs[(kind, h)] = (ms, mib, stats["state"])
+        print(f"{kind:17s} horizon {h:4d}: {ms:8.2f} ms  peak {mib:8.1f} MiB  "
               f"state {stats['state'] / 1024:.1f} KiB/env")  # fmt: skip
 
 # %%

@@ -8,6 +8,8 @@ float32 matmuls, as `train.py` and the tests do.
 The size switch is the environment variable LF2WB_NOTEBOOK_SIZE (`tiny` | `full`; default: tiny
 on a CPU-only machine, full where an accelerator is present). Outputs (figures, tables, run
 directories) go to LF2WB_NOTEBOOK_OUT/<notebook>/ if that is set, else runs/notebooks/<size>/.
+At `full` size the figures and tables a notebook `publish`es are also copied into docs/img/ and
+docs/tables/ (named nbNN_*), where the documentation links them; `tiny` runs never touch docs/.
 
 Run notebooks without Jupyter's UI (what the tests do, and how the GPU figures are made):
 
@@ -74,6 +76,29 @@ def out_dir(notebook: str, size: str) -> Path:
     path = Path(base) / notebook if base else REPO_ROOT / "runs" / "notebooks" / size / notebook
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def trained_dir(size: str) -> Path:
+    """Where the notebooks keep the memory benchmark's trained estimators (shared by 01 and 02:
+    02 reuses what 01 trained with the same settings): $LF2WB_NOTEBOOK_OUT/trained or runs/..."""
+    base = os.environ.get(OUT_ENV)
+    return (Path(base) if base else REPO_ROOT / "runs" / "notebooks" / size) / "trained"
+
+
+def publish(path: str | Path, name: str, size: str) -> Path | None:
+    """At `full` size, copy a figure (.png) into docs/img/<name> or a table (.md, .csv) into
+    docs/tables/<name>; returns the copy (None at other sizes: tiny runs never write to docs/)."""
+    if size != "full":
+        return None
+    import shutil
+
+    src = Path(path)
+    folder = "img" if src.suffix == ".png" else "tables"
+    dest = REPO_ROOT / "docs" / folder / name
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src, dest)
+    print(f"published {dest.relative_to(REPO_ROOT)}")
+    return dest
 
 
 def device_label() -> str:

@@ -142,10 +142,18 @@ def test_smoke_shapes_no_nan(tiny_env_batch, fresh):
             "base_vel": (b, 3),
             "foot_contact": (b, 4),
             "params": (b, randomize.NUM_PARAMS),
+            "episode_clock": (b, 3),
         },
     }
     assert env.action_size == 12 and env.dt == pytest.approx(0.02)
     assert env.observation_size["proprio"] == (lite3.PROPRIO_SIZE,)
+    # The critic's episode clock: phase, time to the switch, time left, from each env's step.
+    step = np.asarray(s.info["step"], np.float64)
+    fwd, total = env.cfg.forward_steps, env.cfg.episode_steps
+    clock = np.stack(
+        [step >= fwd, np.maximum(fwd - step, 0) / fwd, np.maximum(total - step, 0) / total], -1
+    )
+    np.testing.assert_allclose(s.obs["privileged"]["episode_clock"], clock, atol=1e-6)
     for leaf in jax.tree.leaves((s.obs, s.reward, s.metrics, s.info["final_obs"])):
         assert np.all(np.isfinite(np.asarray(leaf)))
     assert s.reward.shape == (b,) and s.done.shape == (b,)
@@ -179,7 +187,13 @@ def test_proprio_is_exactly_the_deployable_layout(tiny_env_batch, fresh):
             atol=2e-5,
         )
     assert set(s.obs) == {"proprio", "depth", "depth_age", "privileged"}
-    assert set(s.obs["privileged"]) == {"map", "base_vel", "foot_contact", "params"}
+    assert set(s.obs["privileged"]) == {
+        "map",
+        "base_vel",
+        "foot_contact",
+        "params",
+        "episode_clock",
+    }
     assert set(s.info["final_obs"]) == {"proprio", "depth_age", "privileged"}
     del env
 

@@ -14,6 +14,7 @@ import pytest
 from envs.elevation import MapConfig, map_shape
 from networks.actor_critic import (
     ActorCritic,
+    critic_extras,
     gaussian_entropy,
     gaussian_log_prob,
     sample_action,
@@ -209,7 +210,14 @@ def test_actor_critic_shapes_and_gaussian():
         priv = obs["privileged"]
         mean, log_std = ac.actor(params, priv["map"], priv["base_vel"], obs["proprio"])
         _, log_std2 = ac.actor(params, priv["map"] + 1.0, priv["base_vel"], obs["proprio"] * 2)
-        value = ac.critic(params, priv["map"], priv["base_vel"], obs["proprio"], priv["params"])
+        value = ac.critic(
+            params,
+            priv["map"],
+            priv["base_vel"],
+            obs["proprio"],
+            priv["params"],
+            critic_extras(priv),
+        )
         k1, k2 = jax.random.split(key)
         action = sample_action(k1, mean, log_std_ref)
         log_p = gaussian_log_prob(mean, log_std_ref, action)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import os
+from pathlib import Path
 from types import SimpleNamespace
 
 import jax
@@ -16,6 +17,7 @@ from brax.envs.base import State
 from envs import randomize
 from lf2wb_jax import evaluate as E
 from lf2wb_jax import protocols as P
+from tests.fixtures_train import fast_call
 
 SCHEDULE_S = (0.2, 0.2)  # forward, backward seconds: 10 + 10 steps
 
@@ -24,12 +26,14 @@ class CraftedEnv:
     """The Lite3Env interface evaluate uses, with scripted outcomes per lane (`terrain_type`):
     lane 0 tracks the command exactly (success), lane 1 walks back only half the commanded
     distance (failure) and touches the terrain in the backward phase, lane 2 terminates at its
-    12th step (failure) at level 0 only. Obs have the real env's shapes."""
+    12th step (failure) at level 0 only. The torso-frame velocity (privileged base_vel) is the
+    commanded one times `gains` (forward phase, backward phase). Obs have the real env's shapes."""
 
     action_size = 12
 
-    def __init__(self, cfg) -> None:
+    def __init__(self, cfg, gains=(1.0, 1.0)) -> None:
         self.cfg = cfg
+        self.gains = gains
         self.dt = cfg.control.dt
         self.forward_steps = round(cfg.command.t_forward / self.dt)
         self.steps = self.forward_steps + round(cfg.command.t_backward / self.dt)
@@ -52,7 +56,7 @@ class CraftedEnv:
             "depth_age": jnp.float32(0.0),
             "privileged": {
                 "map": jnp.zeros(self.map_shape),
-                "base_vel": jnp.zeros(3),
+                "base_vel": jnp.stack([info["vx"], 0.0, 0.0]),
                 "foot_contact": jnp.ones(4),
                 "params": jnp.zeros(self.num_params),
             },
@@ -70,6 +74,7 @@ class CraftedEnv:
             "termination_cause": jnp.int32(0),
             "lane": jnp.asarray(terrain_type, jnp.int32),
             "level": jnp.asarray(level, jnp.int32),
+            "vx": jnp.float32(0.0),
         }
         pipe = SimpleNamespace(qpos=jnp.zeros(19))
         return State(
@@ -87,6 +92,8 @@ class CraftedEnv:
         backward = info["phase"] == 1
         speed = jnp.where(backward & (info["lane"] == 1), 0.5, 1.0)
         x = state.pipeline_state.qpos[0] + speed * info["command"][0] * self.dt
+        gain = jnp.where(backward, self.gains[1], self.gains[0])
+        info["vx"] = (gain * speed * info["command"][0]).astype(jnp.float32)
         terminated = (info["lane"] == 2) & (info["level"] == 0) & (step == 12)
         timeout = step >= self.steps
         info.update(
@@ -222,3 +229,143 @@ def test_evaluate_real_tiny_env(tiny_run_dir):
     _, cells = E.evaluate_run(tiny_run_dir, _cfg(trials=2, lanes_per_delta=2, batch=2), log=print)
     assert len(cells) == 2 and all(c.n == 2 for c in cells)
     assert all(np.isfinite(c.rmse[:, 0]).all() for c in cells)
+
+
+# ----------------------------------------------------------------------------------------------
+# The memory ablation, velocity tracking, and what the command line says while it works
+
+BACKBONES = ("deltanet", "gated_deltanet", "linear_attention", "lstm", "transformer_xl")
+
+
+def _policy(kind: str):
+    """A freshly initialised tiny-preset policy of backbone `kind` (no checkpoint on disk)."""
+    from envs.constants import NUM_JOINTS
+    from envs.elevation import map_shape
+    from lf2wb_jax import config as config_lib
+    from lf2wb_jax import normalizer as nz
+    from lf2wb_jax import ppo, train
+    from networks.estimator import example_obs
+
+    cfg = config_lib.make_config("tiny", backbone=kind)
+    env = CraftedEnv(cfg.env)
+    nets = train.build_networks(cfg, NUM_JOINTS)
+    cam = cfg.env.camera
+    obs = example_obs(1, (cam.height, cam.width), 45, map_shape(cfg.env.map), env.num_params)
+    params = ppo.init_params(nets, jax.random.PRNGKey(1), obs)
+    normaliser = nz.init_normaliser(jax.tree.map(lambda x: x[0], ppo.normaliser_inputs(obs)))
+    return train.LoadedPolicy(cfg, params, normaliser, nets.estimator, nets.actor_critic, 1, None)
+
+
+def _rmse_with_resets(policy, env, level: int, lanes: np.ndarray, steps: int, reset_at: int):
+    """Per-step map RMSE [N, T] of the policy in `env` with the estimator's reset flag raised at
+    steps 0 and `reset_at`: the reference the ablation must equal (the crafted env's obs do not
+    depend on the actions, so the trials see the same observations)."""
+    n = len(lanes)
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    state = jax.vmap(lambda k, ty: env.reset_on_lane(k, jnp.int32(level), ty, jnp.int32(0)))(
+        keys, jnp.asarray(lanes, jnp.int32)
+    )
+
+    def body(carry, t):
+        state, est = carry
+        est, action, out = policy.act(est, state.obs, jnp.full((n,), (t == 0) | (t == reset_at)))
+        rmse = jnp.sqrt(jnp.mean(jnp.square(out.map - state.obs["privileged"]["map"]), (-2, -1)))
+        return (jax.vmap(env.step)(state, action), est), rmse
+
+    init = (state, policy.estimator.initial_state(n))
+    _, rmse = fast_call(lambda c: jax.lax.scan(body, c, jnp.arange(steps)), init)
+    return np.asarray(rmse).T
+
+
+@pytest.mark.parametrize("kind", BACKBONES)
+def test_zero_memory_at_switch_equals_a_reset_at_the_switch(kind):
+    policy = _policy(kind)
+    cfg = _cfg(deltas=(0.2,), trials=2, lanes_per_delta=2, batch=2, zero_memory_at_switch=True)
+    envs = []
+    cells = E.evaluate_policy(
+        policy,
+        cfg,
+        log=lambda s: None,
+        make_env=lambda n, c: envs.append(CraftedEnv(c)) or envs[-1],
+    )
+    cell = cells[0]
+    n_f, normal, zeroed = cell.forward_steps, cell.rmse, cell.zeroed.rmse
+    assert n_f == 10 and normal.shape == zeroed.shape == (2, 20)
+    # The same trials up to the switch; from it on, the estimate starts from an empty memory.
+    np.testing.assert_array_equal(zeroed[:, :n_f], normal[:, :n_f])
+    assert np.abs(zeroed[:, n_f:] - normal[:, n_f:]).max() > 1e-4
+    lanes = np.arange(2) % cfg.lanes_per_delta
+    ref = _rmse_with_resets(policy, envs[0], 0, lanes, 20, reset_at=n_f)
+    np.testing.assert_allclose(zeroed, ref, rtol=1e-5, atol=1e-6)
+    assert cell.zeroed.backward_rmse() == pytest.approx(P.pooled_rmse(ref[:, n_f:]), rel=1e-5)
+    np.testing.assert_array_equal(
+        cell.zeroed.success, cell.success
+    )  # the crafted env ignores actions
+
+
+def test_tracking_error_per_phase_from_records():
+    sched = P.Protocol("T", 0.1, 0.1).schedule()  # 5 + 5 steps
+    cmd = np.where(np.arange(10) < 5, 0.5, -0.4)[None].repeat(3, 0)
+    vx = cmd.copy()
+    vx[0] += 0.1  # trial 0: 0.1 m/s off throughout
+    vx[1, :5] -= 0.3  # trial 1: 0.3 forward, exact backward
+    vx[1, 0] = 9.0  # ... except in the settling step, left out
+    vx[2] += 0.2  # trial 2 falls at step 7: its steps 7.. do not count
+    vx[2, 7:] = 5.0
+    alive = np.ones((3, 10), bool)
+    alive[2, 8:] = False
+    terminated = np.zeros((3, 10), bool)
+    terminated[2, 7] = True
+    rec = {"vx": vx, "cmd_vx": cmd, "alive": alive, "terminated": terminated}
+    tr = E.tracking_from_records(sched.protocol, sched, rec, settle_s=0.02)
+    np.testing.assert_allclose(tr.forward_error, [0.1, 0.3, 0.2], atol=1e-12)
+    np.testing.assert_allclose(tr.backward_error, [0.1, 0.0, 0.2], atol=1e-12)  # step 6 only
+    np.testing.assert_array_equal(tr.terminated, [False, False, True])
+    mean, sd, n = tr.forward()
+    assert (mean, sd, n) == pytest.approx((0.2, 0.1, 3))
+    assert tr.backward()[:2] == pytest.approx((0.1, 0.1))
+
+
+def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(
+    tiny_run_dir, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setattr(E.registry, "make", lambda name, config: CraftedEnv(config, (0.8, 0.6)))
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run_dir, run)
+    args = [str(run), "--protocols", "P1", "--durations", "P1=0.2,0.2", "--deltas", "0.2",
+            "--trials", "3", "--lanes-per-delta", "3", "--batch", "2", "--zero-memory-at-switch",
+            "--tracking", "--tracking-settle-s", "0.04"]  # fmt: skip
+    paths = E.main(args)
+    out, err = capsys.readouterr()
+    # Where it writes comes first, before any compile; then what it compiles; the paths at the end.
+    where = out.index(f"results of {run} go to {run / 'eval'}/")
+    assert where < out.index("compiling the rollout of P1 (F0.2s->B0.2s) (20 steps x 2 trials)")
+    assert out.index("compiled in") < out.index("evaluate: wrote")
+    assert out.rstrip().endswith(str(run / "eval" / "eval_config.json"))
+    for p in paths.values():
+        assert f"  {p}\n" in out and p.stat().st_size > 0
+    # A progress bar over the 2 + 2 + 2 batches (cells, the ablation, tracking) with an ETA.
+    assert "6/6" in err and "batch" in err and "<" in err
+    md = paths["markdown"].read_text()
+    assert md.startswith("# Policy evaluation: deltanet (run)\n")
+    assert "(evaluation)" not in md and "## Memory zeroed at the forward->backward switch" in md
+    assert "| deltanet (run) | P1 (F0.2s->B0.2s) | 3 | 0 | 0.100 ± 0.000 | 0.200 ± 0.000 |" in md
+    row = next(csv.DictReader(paths["csv"].open()))
+    assert row["zeroed_successes"] == "1" and float(row["zeroed_backward_rmse_m"]) > 0
+    track = next(csv.DictReader(paths["tracking_csv"].open()))
+    assert float(track["forward_mean_mps"]) == pytest.approx(0.1, abs=1e-5)
+    assert float(track["backward_mean_mps"]) == pytest.approx(0.2, abs=1e-5)
+    assert track["backward_trials"] == "3" and track["settle_s"] == "0.04"
+
+
+def test_a_large_job_on_a_cpu_suggests_smaller_options():
+    big = E._plan_lines(E.EvalConfig(), [Path("runs/a")], None)
+    assert big[0].startswith("evaluate: 1 run x 5 protocols x 4 deltas x 381 trials = ")
+    assert any(E.QUICK_OPTIONS in line for line in big) == (jax.devices()[0].platform == "cpu")
+    small = E._plan_lines(_cfg(trials=3), [Path("runs/a"), Path("runs/b")], Path("cmp"))
+    assert not any(E.QUICK_OPTIONS in line for line in small)
+    assert "  the runs side by side go to cmp/ (comparison.md, .csv, ...)" in small
+    with pytest.raises(ValueError, match="tracking_settle_s=0.2 s leaves nothing"):
+        _cfg(tracking=True, tracking_settle_s=0.2)

@@ -12,12 +12,12 @@ time budget; the reference is `LoadedPolicy.act` (the trainer's own code path) i
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import onnx
 import pytest
 
 from envs import constants as C
@@ -27,6 +27,13 @@ from lf2wb_jax import export, train
 from lf2wb_jax.normalizer import NormaliserState
 from networks.backbones import make_backbone
 from networks.estimator import example_obs
+
+# ONNX comes with the `export` extra; without it the ONNX tests skip and the rest still run.
+ONNX_MISSING = export.missing_modules(("onnx", "jax2onnx", "onnxruntime"))
+needs_onnx = pytest.mark.skipif(
+    bool(ONNX_MISSING),
+    reason=f'{", ".join(ONNX_MISSING)} not installed: pip install -e ".[export]"',
+)
 
 STEPS = 3000
 # float32 after 3000 free-running steps through perturbed random weights: the largest errors
@@ -144,7 +151,10 @@ def exported(tmp_path_factory, run_dir) -> Path:
     return out
 
 
+@needs_onnx
 def test_artifact_layout_and_metadata(exported, deltanet_policy):
+    import onnx
+
     names = sorted(p.name for p in exported.iterdir())
     assert names == sorted(export.ARTIFACT_FILES)
     meta = export.read_metadata(exported)
@@ -209,6 +219,7 @@ def test_artifact_layout_and_metadata(exported, deltanet_policy):
     assert meta["state"]["initial_is_zero"] and not any(np.any(x) for x in initial.values())
 
 
+@needs_onnx
 def test_onnx_and_jax_export_agree_with_the_policy_over_3000_steps(exported, deltanet_policy):
     episode = _episode(deltanet_policy.config)
     ref = _reference(deltanet_policy, episode)
@@ -238,6 +249,7 @@ def test_onnx_and_jax_export_agree_with_the_policy_over_3000_steps(exported, del
     assert np.abs(fresh["map"] - got["map"][2000:2010]).max() > 1e-3
 
 
+@needs_onnx
 def test_transformer_xl_ring_buffer_state_exports(tmp_path):
     """Transformer-XL's state (float memory, bool validity, int32 write index) round-trips; the
     ring buffer wraps many times within the 300 steps (tiny window 6)."""
@@ -257,6 +269,7 @@ def test_transformer_xl_ring_buffer_state_exports(tmp_path):
     np.testing.assert_array_equal(got["next_state.index"], (np.arange(300) + 1) % 6)
 
 
+@needs_onnx
 def test_lowering_rewrites_keep_values():
     """The forms rewritten for jax2onnx (scans incl. reverse, contraction-free dot_general, NHWC
     max/sum pooling, vmapped single-slice scatter, bool select) equal the original lax ops,
@@ -341,3 +354,32 @@ def test_bad_requests_fail_clearly(tmp_path, run_dir, capsys):
         [export.JAX_FILE, export.META_FILE, export.STATE_FILE]
     )
     assert export.read_metadata(busy)["files"]["jax"] == export.JAX_FILE
+
+
+def test_without_the_export_extra_onnx_is_one_line_and_jax_still_exports(
+    run_dir, tmp_path, monkeypatch, capsys
+):
+    for name in ("onnx", "jax2onnx"):
+        monkeypatch.setitem(sys.modules, name, None)  # what `import onnx` meets without the extra
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit) as err:
+        export.main([str(run_dir), "--out", str(out)])  # the default format: all
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert err.value.code == 2 and len(lines) == 1, lines
+    assert "ONNX export needs onnx, jax2onnx, not installed" in lines[0]
+    assert 'pip install -e ".[export]"' in lines[0] and "--format jax" in lines[0]
+    assert not out.exists()  # nothing was loaded or written
+    with pytest.raises(export.ExportError, match=r"pip install -e \"\.\[export\]\""):
+        export.export_policy(run_dir, out, export.ExportConfig(format="onnx"))
+    export.main([str(run_dir), "--out", str(out), "--format", "jax"])
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [export.JAX_FILE, export.META_FILE, export.STATE_FILE]
+    )
+
+
+def test_without_flatbuffers_the_jax_format_is_one_line(run_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "flatbuffers", None)
+    with pytest.raises(SystemExit) as err:
+        export.main([str(run_dir), "--out", str(tmp_path / "o"), "--format", "jax"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert err.value.code == 2 and len(lines) == 1 and "needs flatbuffers" in lines[0]

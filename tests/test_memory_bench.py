@@ -4,6 +4,7 @@ terrain-memory benchmark end to end at tiny size."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 
 import jax.numpy as jnp
@@ -204,23 +205,91 @@ def test_windows_follow_the_trainer_stream_layout():
                 assert (e[row, j], s[row, j], r[row, j]) == (ref_ep, ref_t, ref_t == 0)
 
 
-def test_windowed_evaluation_equals_one_long_window(scripted_steps):
+def _untrained(ep, kind="deltanet", seeds=(0,)):
+    """A Trained holding freshly initialised tiny estimators (one per seed) for episodes `ep`."""
     import jax
 
     from lf2wb_jax import memory_bench as mb
     from networks import estimator as est_lib
 
-    ep = jax.tree.map(lambda x: jnp.asarray(x)[None], scripted_steps.episode)
-    est = est_lib.Estimator(mb.estimator_config(est_lib.tiny_config(), "deltanet"))
+    est = est_lib.Estimator(mb.estimator_config(est_lib.tiny_config(), kind))
     norm = mb.proprio_normaliser(ep)
     obs = mb.window_obs(ep, jnp.zeros((1, 1), jnp.int32), jnp.zeros((1, 1), jnp.int32))
-    params = est.init(jax.random.PRNGKey(0), jax.tree.map(lambda x: x[:, 0], obs))
-    trained = mb.Trained("deltanet", est, params, norm, 0, 0, 0.0, 0.0)
+    one = jax.tree.map(lambda x: x[:, 0], obs)
+    params = [est.init(jax.random.PRNGKey(s), one) for s in seeds]
+    params = jax.tree.map(lambda *x: jnp.stack(x), *params)
+    return mb.Trained(kind, est, params, norm, 0, 0, (0.0,) * len(seeds), 0.0, tuple(seeds))
+
+
+def test_windowed_evaluation_equals_one_long_window(scripted_steps):
+    import jax
+
+    from lf2wb_jax import memory_bench as mb
+
+    ep = jax.tree.map(lambda x: jnp.asarray(x)[None], scripted_steps.episode)
+    trained = _untrained(ep, seeds=(0, 1))
     T = ep.proprio.shape[1]
-    short = mb.make_evaluator(trained, 7)(ep, T)  # 15 windows, the last one padded
-    whole = mb.make_evaluator(trained, T)(ep, T)
-    assert short.shape == whole.shape == (1, T)
-    np.testing.assert_allclose(short, whole, rtol=1e-4, atol=1e-5)
+    every = scripted_steps.cfg.camera.update_every
+    short = mb.make_evaluator(trained, 7, every)(ep, T)  # 15 windows, the last one padded
+    whole = mb.make_evaluator(trained, T, every)(ep, T)
+    h_m = ep.map.shape[2]
+    assert short.shape == whole.shape == (2, 1, T, h_m)
+    np.testing.assert_allclose(short, whole, rtol=1e-4, atol=1e-6)
+    # Row MSE is the map error by rows: check one step against the estimator run directly.
+    obs = mb._normalised(trained.normaliser, mb.window_obs(
+        ep, jnp.zeros((1, T), jnp.int32), jnp.arange(T)[None]
+    ))  # fmt: skip
+    p1 = jax.tree.map(lambda x: x[1], trained.params)
+    resets = jnp.zeros((1, T), bool).at[:, 0].set(True)
+    _, out = trained.estimator.sequence(p1, trained.estimator.initial_state(1), obs, resets)
+    ref = np.mean((np.asarray(out.map) - np.asarray(ep.map)) ** 2, axis=-1)
+    np.testing.assert_allclose(whole[1], ref, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(
+        mb.step_rmse(whole[1]), np.sqrt(np.mean((out.map - ep.map) ** 2, axis=(-2, -1))), rtol=1e-4
+    )
+
+
+def _episodes_pair(scripted_steps):
+    """The fixture's episode and a second one (reversed in time), stacked [2, T, ...]."""
+    import jax
+
+    e = scripted_steps.episode
+    return jax.tree.map(lambda x: jnp.asarray(np.stack([x, x[::-1]])), e)
+
+
+def test_deduplicated_window_obs_show_every_step_its_own_frame(scripted_steps):
+    from lf2wb_jax import memory_bench as mb
+    from networks import estimator as est_lib
+
+    ep = _episodes_pair(scripted_steps)
+    every = scripted_steps.cfg.camera.update_every
+    T = ep.proprio.shape[1]
+    k = 23
+    # Windows that start anywhere and cross from one episode into the other (trainer layout).
+    ids = np.array([[0] * 10 + [1] * 13, [1] * 23, [0] * 23])
+    steps = np.array([list(range(T - 10, T)) + list(range(13)), list(range(3, 26)),
+                      list(range(51, 74))])  # fmt: skip
+    plain = mb.window_obs(ep, jnp.asarray(ids), jnp.asarray(steps))
+    dedup = mb.window_obs(ep, jnp.asarray(ids), jnp.asarray(steps), mb.max_window_frames(k, every))
+    slot = np.asarray(dedup[est_lib.FRAME_INDEX])
+    frames = np.asarray(dedup["depth"])
+    seen = np.take_along_axis(frames, slot[..., None, None], axis=1)
+    np.testing.assert_array_equal(seen, np.asarray(plain["depth"]))
+    # Each distinct frame is stored once per row: as many slots used as frame changes.
+    fi = np.asarray(ep.frame_index)[ids, steps]
+    changes = 1 + ((ids[:, 1:] != ids[:, :-1]) | (fi[:, 1:] != fi[:, :-1])).sum(axis=1)
+    np.testing.assert_array_equal(slot.max(axis=1) + 1, changes)
+    assert frames.shape[1] == mb.max_window_frames(k, every) >= changes.max()
+    # The estimator gives the same outputs from either form.
+    trained = _untrained(ep)
+    import jax
+
+    params = jax.tree.map(lambda x: x[0], trained.params)
+    resets = jnp.asarray(steps == 0)
+    state = trained.estimator.initial_state(3)
+    _, a = trained.estimator.sequence(params, state, plain, resets)
+    _, b = trained.estimator.sequence(params, state, dedup, resets)
+    np.testing.assert_allclose(np.asarray(a.map), np.asarray(b.map), rtol=1e-5, atol=1e-6)
 
 
 def test_memory_bench_tiny_end_to_end_writes_its_files(tmp_path):
@@ -228,23 +297,49 @@ def test_memory_bench_tiny_end_to_end_writes_its_files(tmp_path):
 
     out = tmp_path / "mb"
     args = ["--size", "tiny", "--backbones", "deltanet", "--protocols", "P1,P2", "--deltas", "0.2,0.8",
-            "--train-lanes", "4", "--updates", "3", "--out-dir", str(out)]  # fmt: skip
+            "--train-lanes", "4", "--updates", "3", "--pauses", "0,5", "--out-dir", str(out)]  # fmt: skip
     paths = mb.main(args)
-    for key in ("markdown", "csv", "traces", "figure", "config"):
+    for key in ("markdown", "csv", "pause_csv", "recall_csv", "traces", "figure", "pause_figure",
+                "recall_figure", "config"):  # fmt: skip
         assert paths[key].parent == out and paths[key].stat().st_size > 0
     rows = list(csv.DictReader(paths["csv"].open()))
     assert [(r["backbone"], r["protocol"], float(r["delta"])) for r in rows] == [
         ("deltanet", p, d) for p in ("P1", "P2") for d in (0.2, 0.8)
     ]
-    assert all(
-        np.isfinite(float(r["backward_rmse_m"])) and float(r["backward_rmse_m"]) > 0 for r in rows
-    )
+    for r in rows:  # two seeds by default at tiny size: the mean and std are of their values
+        seeds = [float(v) for v in r["backward_rmse_seeds_m"].split(";")]
+        assert r["seeds"] == "2" and len(seeds) == 2 and all(np.isfinite(seeds))
+        assert float(r["backward_rmse_m"]) == pytest.approx(np.mean(seeds), abs=2e-6)
+        assert float(r["backward_rmse_std_m"]) == pytest.approx(np.std(seeds, ddof=1), abs=2e-6)
     # P2 has twice P1's forward phase (tiny preset: 0.1 x the paper's seconds).
     assert [float(r["forward_s"]) for r in rows] == pytest.approx([1.0, 1.0, 2.0, 2.0])
+    pause = list(csv.DictReader(paths["pause_csv"].open()))
+    assert [(r["protocol"], float(r["pause_s"])) for r in pause] == [
+        ("P1", 0.0), ("P1", 0.0), ("P1_pause5", 0.5), ("P1_pause5", 0.5)
+    ]  # fmt: skip
+    # A pause of 0 is P1 itself: the same lanes, walks and estimators give the same numbers.
+    assert [r["backward_rmse_seeds_m"] for r in pause[:2]] == [
+        r["backward_rmse_seeds_m"] for r in rows[:2]
+    ]
     md = paths["markdown"].read_text()
-    assert "| deltanet |" in md and "P2 δ=0.8" in md
+    assert "| deltanet |" in md and "P2 δ=0.8" in md and "pause 0.5 s" in md
     traces = np.load(paths["traces"])
     assert traces["deltanet/P2/0.8"].shape == (150,)
+    assert traces["deltanet/P1_pause5/0.2/seeds"].shape == (2, 125)
+    recall = list(csv.DictReader(paths["recall_csv"].open()))
+    assert recall and {r["delta"] for r in recall} == {"0.2", "0.8"}
+    # Every backward map row of every lane lands in one bin, unless it was never seen.
+    for d in ("0.2", "0.8"):
+        n = sum(int(traces[f"recall/deltanet/{p}/{d}/counts"].sum()) for p in ("P1", "P2"))
+        assert n == sum(int(r["samples"]) for r in recall if r["delta"] == d)
+        assert n <= 2 * (50 + 50) * 25  # lanes x backward steps (P1 + P2) x map rows
+    # A second run finds the estimators it saved and does not train again.
+    logs = []
+    mb.run_benchmark(mb.tiny_config(backbones=("deltanet",), protocols=("P1",), deltas=(0.2,),
+                                    train_lanes=4, updates=3, pauses=()), logs.append,
+                     out / "trained")  # fmt: skip
+    assert any(line.startswith("loaded deltanet") for line in logs)
+    assert not any(line.startswith("trained deltanet") for line in logs)
 
 
 def test_memory_bench_bad_input_is_a_clear_error():
@@ -256,3 +351,273 @@ def test_memory_bench_bad_input_is_a_clear_error():
         mb.tiny_config(backbones=("gru",))
     with pytest.raises(ValueError, match="window"):
         mb.tiny_config(window=0)
+    with pytest.raises(ValueError, match="BenchConfig.seeds"):
+        mb.tiny_config(seeds=0)
+    with pytest.raises(ValueError, match="BenchConfig.pauses"):
+        mb.tiny_config(pauses=(0.0, -5.0))
+    with pytest.raises(ValueError, match="unknown protocol 'P7'"):
+        mb.tiny_config(pause_protocol="P7")
+    with pytest.raises(ValueError, match="--pauses"):
+        mb.main(["--size", "tiny", "--pauses", "0,five"])
+    with pytest.raises(ValueError, match="pause_s"):
+        P.Protocol("P1", 10.0, 10.0, pause_s=-1.0)
+
+
+# ----------------------------------------------------------------------------- a robot that waits
+
+
+@pytest.fixture(scope="module")
+def paused_walks():
+    """The same tiny walk (same key, lane and length) without and with a 17-step pause."""
+    import jax
+
+    from envs import terrain as tr
+
+    tcfg = tr.tiny_config()
+    lane = tr.generate_lane(tcfg, 0.6, "steps", 3)
+    start = np.asarray(tr.lane_start(tr.single_lane_config(tcfg, 0.6, "steps", 3), 0, 0))
+    cfg = scripted.tiny_config()
+    fn = jax.jit(lambda pause: scripted.scripted_episode(
+        jax.random.PRNGKey(5), tr.Terrain(lane.heights, lane.origin, lane.resolution), start,
+        FORWARD_STEPS + 17 + 40, FORWARD_STEPS, cfg, pause,
+    ))  # fmt: skip
+    plain, paused = (jax.tree.map(np.asarray, fn(jnp.int32(p))) for p in (0, 17))
+    return plain, paused, 17, cfg
+
+
+def test_pause_schedules_a_standing_phase_of_the_requested_length(paused_walks):
+    plain, paused, pause, cfg = paused_walks
+    F, T = FORWARD_STEPS, paused.proprio.shape[0]
+    stand = slice(F, F + pause)
+    # Phases: forward, exactly `pause` standing steps, then backward to the end.
+    want = np.r_[np.zeros(F), np.full(pause, P.STANDING), np.ones(T - F - pause)].astype(np.int32)
+    np.testing.assert_array_equal(paused.pose.phase, want)
+    sched = P.Protocol("P", F * cfg.dt, 40 * cfg.dt, pause * cfg.dt).schedule(cfg.dt)
+    assert (sched.pause_steps, sched.backward_start) == (pause, F + pause)
+    np.testing.assert_array_equal(sched.phases(), want[: sched.total_steps])
+    np.testing.assert_array_equal(sched.commanded_vx(0.6, 0.4)[stand], 0.0)
+    # Standing: every command is zero (pose.command and the proprio's command channels) and the
+    # pose is the one the robot stopped in, unchanged.
+    np.testing.assert_array_equal(paused.pose.command[stand], 0.0)
+    np.testing.assert_array_equal(paused.proprio[stand, -3:], 0.0)
+    for field in ("pos", "rot", "yaw", "gait_phase"):
+        held = getattr(paused.pose, field)[F - 1]
+        np.testing.assert_array_equal(getattr(paused.pose, field)[stand], np.broadcast_to(
+            held, getattr(paused.pose, field)[stand].shape))  # fmt: skip
+    # ... so it sees and maps the same ground: body velocities, joint motion and map constant.
+    inner = slice(F + 1, F + pause - 1)  # (central differences straddle the ends)
+    np.testing.assert_allclose(paused.pose.vel_body[inner], 0.0, atol=1e-6)
+    np.testing.assert_allclose(paused.pose.ang_vel_body[inner], 0.0, atol=1e-5)
+    np.testing.assert_allclose(paused.proprio[inner, 6:18], 0.0, atol=1e-6)  # q - q0
+    # (dq differentiates q, which differentiates the path: two steps from either end)
+    np.testing.assert_allclose(paused.proprio[F + 2 : F + pause - 2, 18:30], 0.0, atol=1e-6)
+    np.testing.assert_allclose(paused.map[stand], np.broadcast_to(paused.map[F - 1],
+                                                                  paused.map[stand].shape))  # fmt: skip
+    # Before the pause the walk is the plain one; after it the robot starts back from rest and
+    # walks backward: every commanded vx is negative and x falls from the standing position.
+    np.testing.assert_allclose(paused.pose.pos[:F], plain.pose.pos[:F], atol=1e-6)
+    np.testing.assert_allclose(paused.proprio[: F - 2], plain.proprio[: F - 2], atol=1e-6)
+    back = slice(F + pause, T)
+    assert np.all(paused.pose.command[back, 0] < 0)
+    x = paused.pose.pos[:, 0]
+    assert np.all(np.diff(x[F + pause - 1 :]) < 0)
+    assert abs(paused.pose.vel_body[F + pause, 0]) < abs(plain.pose.vel_body[F, 0])  # from rest
+
+
+def test_rendered_pause_follows_the_schedule():
+    from lf2wb_jax import memory_bench as mb
+
+    cfg = mb.tiny_config(eval_lanes=2)
+    (p0, p5) = cfg.pause_list()[:2]  # P1 with 0 and 5 s (0.5 s at tiny size) of standing
+    assert (p0.name, p5.name, p5.pause_s) == ("P1", "P1_pause5", pytest.approx(0.5))
+    lanes = mb.eval_lanes_for(cfg, 0.4)
+    longest = cfg.protocol_list()[-1].schedule(cfg.walk.dt).total_steps
+    for p in (p0, p5):
+        sched = p.schedule(cfg.walk.dt)
+        ep = mb.render_episodes(lanes, sched, cfg.walk, mb.cell_key(cfg, p.name, 0.4), 2, longest)
+        phase = np.asarray(ep.pose.phase)[:, : sched.total_steps]
+        np.testing.assert_array_equal(phase, np.broadcast_to(sched.phases(), phase.shape))
+        if p is p0:
+            x0 = np.asarray(ep.pose.pos[:, : sched.forward_steps])
+        else:  # the same walk up to the pause (a paused protocol walks its base's key)
+            np.testing.assert_allclose(np.asarray(ep.pose.pos[:, : sched.forward_steps - 1]),
+                                       x0[:, :-1], atol=1e-6)  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- the recall curve
+
+
+def _crafted_walk() -> np.ndarray:
+    """Base x [2, T]: forward with a wobble, a stop, backward past the start (and the same walk
+    shifted 3 m along the lane)."""
+    v = np.r_[np.full(40, 0.05) + 0.01 * np.sin(np.arange(40)), np.zeros(12), np.full(60, -0.06)]
+    x = 1.0 + np.cumsum(v)
+    return np.stack([x, x + 3.0])
+
+
+def _recall_loop(x, offsets, near, far):
+    """Metres walked since lane point x_t + offset was in view, by brute force over s <= t."""
+    n, t_len = x.shape
+    out = np.full((n, t_len, len(offsets)), np.inf)
+    for i in range(n):
+        for t in range(t_len):
+            for r, q in enumerate(offsets):
+                for s in range(t, -1, -1):  # the latest s first
+                    if near <= x[i, t] + q - x[i, s] <= far:
+                        out[i, t, r] = np.abs(np.diff(x[i, s : t + 1])).sum()
+                        break
+    return out
+
+
+def test_recall_distance_matches_a_direct_loop():
+    from lf2wb_jax import memory_bench as mb
+
+    x = _crafted_walk()
+    offsets = np.linspace(-1.2, 1.2, 25)
+    near, far = 0.43, 1.87
+    got = np.asarray(mb.recall_distance(jnp.asarray(x), jnp.asarray(offsets), near, far, chunk=16))
+    ref = _recall_loop(x, offsets, near, far)
+    np.testing.assert_array_equal(np.isinf(got), np.isinf(ref))
+    np.testing.assert_allclose(got[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-4)
+    np.testing.assert_allclose(got[0], got[1], atol=1e-4)  # a shift along the lane changes nothing
+    # Rows in the footprint are in view now; rows behind the robot at the start were never seen.
+    in_view = (offsets >= near) & (offsets <= far)
+    assert np.all(got[:, :, in_view] == 0.0)
+    assert np.isinf(got[0, 0, offsets < near]).all()
+    # While standing nothing is walked: the distance of every row holds still.
+    np.testing.assert_array_equal(
+        got[:, 41:52], np.broadcast_to(got[:, 40:41], got[:, 41:52].shape)
+    )
+    # Walking back, the ground under the base (offset 0) was last seen `near` m before the
+    # turn... plus the way to the turn and back: 2 (x_turn - x_t) + near, up to one step's slack.
+    # Once the base is back within `near` of where it started, that ground was never in view.
+    t = np.arange(52, 112)
+    seen = x[0, t] >= x[0, 0] + near
+    turn = x[0, :52].max()
+    want = 2 * (turn - x[0, t]) + near
+    under = got[0, t, 12]
+    assert seen.sum() > 20 and np.all(np.abs(under - want)[seen] < 0.07)
+    assert np.isinf(under[~seen]).all()
+
+
+def test_recall_bins_pool_squared_errors_like_numpy():
+    from lf2wb_jax import memory_bench as mb
+
+    rng = np.random.default_rng(0)
+    dist = rng.uniform(-0.5, 6.5, (3, 40, 5))
+    dist[0, :3] = np.inf  # never seen
+    sq = rng.uniform(0, 1, (2, *dist.shape))
+    sq[1, 2, 7, 1] = np.nan
+    edges = np.arange(0, 6.01, 0.5)
+    sums, counts = mb.recall_bins(dist, sq, edges)
+    finite = np.isfinite(sq).all(axis=0)
+    for i in range(len(edges) - 1):
+        sel = (dist >= edges[i]) & (dist < edges[i + 1]) & finite
+        assert counts[i] == sel.sum()
+        np.testing.assert_allclose(sums[:, i], [sq[s][sel].sum() for s in range(2)], rtol=1e-12)
+    rmse = mb.pooled_bins(sums, counts)
+    np.testing.assert_allclose(rmse[0], [math.sqrt(sums[0, i] / counts[i]) for i in range(12)])
+    assert np.isnan(mb.pooled_bins(np.zeros((1, 1)), np.zeros(1, int))).all()
+
+
+def test_recall_curve_of_a_crafted_walk_recovers_the_error_it_was_given():
+    """Errors that grow with the distance since seen come back out of the bins by distance."""
+    from lf2wb_jax import memory_bench as mb
+
+    x = _crafted_walk()
+    offsets = np.linspace(-1.2, 1.2, 25)
+    dist = np.asarray(mb.recall_distance(jnp.asarray(x), jnp.asarray(offsets), 0.43, 1.87))
+    back = dist[:, 52:]
+    sq = np.where(np.isfinite(back), (0.1 + 0.2 * np.nan_to_num(back, posinf=0)) ** 2, 1.0)
+    recall = mb.Recall(np.arange(0, 8.01, 0.25), {}, 0.43, 1.87)
+    recall.bins[("a", "P", 0.2)] = mb.recall_bins(back, sq[None], recall.edges)
+    rmse, counts = recall.pooled("a")
+    ok = counts > 0
+    centres = 0.5 * (recall.edges[:-1] + recall.edges[1:])
+    np.testing.assert_allclose(rmse[0, ok], 0.1 + 0.2 * centres[ok], atol=0.2 * 0.125 + 1e-9)
+    # Coarser bins are sums of the fine ones.
+    coarse, c_counts = recall.pooled("a", edges=np.array([0.0, 1.0, 4.0, 8.0]))
+    for lo, hi, i in ((0, 4, 0), (4, 16, 1), (16, 32, 2)):
+        assert c_counts[i] == counts[lo:hi].sum()
+    with pytest.raises(ValueError, match="not fine-bin edges"):
+        recall.pooled("a", edges=np.array([0.0, 0.3]))
+
+
+def test_camera_footprint_is_where_the_centre_rays_meet_flat_ground():
+    from envs import depth as depth_lib
+    from lf2wb_jax import memory_bench as mb
+
+    for cam in (depth_lib.CameraConfig(), depth_lib.tiny_config()):
+        near, far = mb.camera_footprint(cam, 0.35)
+        # Independent trigonometry in the camera's vertical plane: row r's ray leaves the axis at
+        # atan(v_r / f) below it; it meets the ground at h / tan(depression); depth = slant x cos.
+        f = 1.0 / math.tan(math.radians(cam.hfov_deg) / 2)
+        v = ((np.arange(cam.height) + 0.5) - cam.height / 2) / (cam.width / 2)
+        below = np.arctan(v / f)
+        dep = math.radians(cam.pitch_deg) + below
+        h = 0.35 + cam.pos[2]
+        hits = dep > 0
+        ground = h / np.tan(dep[hits])
+        depth = h / np.sin(dep[hits]) * np.cos(below[hits])
+        xs = cam.pos[0] + ground[depth <= cam.max_range]
+        assert near == pytest.approx(xs.min(), abs=0.01)
+        assert far == pytest.approx(xs.max(), abs=0.03)
+        assert 0.2 < near < far < cam.pos[0] + cam.max_range
+
+
+# ----------------------------------------------------------------------------- seeds, saving
+
+
+def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path):
+    """The vmapped seeds are the same estimators that separate single-seed runs train."""
+    import jax
+
+    from lf2wb_jax import memory_bench as mb
+
+    cfg = mb.tiny_config(train_lanes=3, updates=2, rows=2, window=10)
+    data = mb.render_training_data(cfg)
+    both = mb.train_backbone(
+        "deltanet", dataclasses.replace(cfg, seeds=2), data, log=lambda s: None
+    )
+    for i, seed in enumerate((0, 1)):
+        alone = mb.train_backbone(
+            "deltanet", dataclasses.replace(cfg, seeds=1, seed=seed), data, log=lambda s: None
+        )
+        for a, b in zip(jax.tree.leaves(both.params), jax.tree.leaves(alone.params), strict=True):
+            np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b)[0], rtol=2e-4, atol=2e-6)
+        assert both.final_loss[i] == pytest.approx(alone.final_loss[0], rel=1e-4)
+    # Saved and loaded back: the same estimators; another training setting does not match.
+    path = mb.save_trained(tmp_path / "deltanet.msgpack", dataclasses.replace(cfg, seeds=2), both)
+    back = mb.load_trained(path, dataclasses.replace(cfg, seeds=2, deltas=(0.8,)), "deltanet")
+    assert back is not None and back.seeds == (0, 1) and back.final_loss == both.final_loss
+    for a, b in zip(jax.tree.leaves(both.params), jax.tree.leaves(back.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(back.normaliser.mean["proprio"], both.normaliser.mean["proprio"])
+    assert mb.load_trained(path, dataclasses.replace(cfg, seeds=2, updates=3), "deltanet") is None
+    assert mb.load_trained(path, dataclasses.replace(cfg, seeds=2), "lstm") is None
+
+
+def test_training_loss_is_the_trainers_squared_norms_on_a_clipped_map():
+    from lf2wb_jax import memory_bench as mb
+    from networks import estimator as est_lib
+
+    rng = np.random.default_rng(2)
+    pred_map, true_map = rng.normal(0, 0.8, (2, 3, 4, 25, 11)).astype(np.float32)
+    pred_vel, true_vel = rng.normal(0, 0.5, (2, 3, 4, 3)).astype(np.float32)
+    cfg = mb.tiny_config(map_coef=0.7, vel_coef=0.2, map_target_clip=1.0)
+    target = np.asarray(mb.map_target(jnp.asarray(true_map), cfg.map_target_clip))
+    np.testing.assert_array_equal(target, np.clip(true_map, -1.0, 1.0))
+    out = est_lib.EstimatorOutput(jnp.asarray(pred_map), jnp.asarray(pred_vel))
+    loss, map_mse = mb.estimator_loss(out, jnp.asarray(target), jnp.asarray(true_vel), cfg)
+    # |m_hat - m|^2 summed over the 275 cells, |v_hat - v|^2 over 3 components, mean over steps.
+    ref_map = np.mean(
+        [np.sum((pred_map[i, j] - target[i, j]) ** 2) for i in range(3) for j in range(4)]
+    )
+    ref_vel = np.mean(
+        [np.sum((pred_vel[i, j] - true_vel[i, j]) ** 2) for i in range(3) for j in range(4)]
+    )
+    assert float(loss) == pytest.approx(0.7 * ref_map + 0.2 * ref_vel, rel=1e-5)
+    assert float(map_mse) == pytest.approx(np.mean((pred_map - target) ** 2), rel=1e-5)
+    np.testing.assert_array_equal(np.asarray(mb.map_target(jnp.asarray(true_map), None)), true_map)
+    with pytest.raises(ValueError, match="map_target_clip"):
+        mb.tiny_config(map_target_clip=0.0)

@@ -144,3 +144,32 @@ def test_rmse_helpers_against_numpy_loops():
             assert trace[t] == pytest.approx(sum(vals) / len(vals))
         else:
             assert np.isnan(trace[t])
+
+
+def test_a_pause_stands_between_the_phases():
+    p = P.PROTOCOLS["P1"].with_pause(5.0)
+    assert (p.name, p.label) == ("P1_pause5", "P1_pause5 (F10s->S5s->B10s)")
+    assert P.PROTOCOLS["P1"].with_pause(0.0) == P.PROTOCOLS["P1"]
+    sched = p.schedule(0.02)
+    assert (sched.forward_steps, sched.pause_steps, sched.backward_steps) == (500, 250, 500)
+    assert (sched.backward_start, sched.total_steps) == (750, 1250)
+    phases = sched.phases()
+    assert np.flatnonzero(np.diff(phases)).tolist() == [499, 749]  # two switches
+    assert set(phases[500:750]) == {P.STANDING} and set(phases[750:]) == {P.BACKWARD}
+    vx = sched.commanded_vx(0.6, 0.4)
+    np.testing.assert_allclose(vx, np.r_[np.full(500, 0.6), np.zeros(250), np.full(500, -0.4)])
+    with pytest.raises(ValueError, match="pause_s.*not a non-negative multiple"):
+        P.Protocol("Q", 1.0, 1.0, pause_s=0.03).schedule(0.02)
+
+
+def test_backward_trace_figure_keeps_its_title_inside_the_image(tmp_path):
+    """A title wider than a one-panel grid is wrapped, not cut off at the image's edges."""
+    import matplotlib.image as mpimg
+
+    traces = {("a", "P1", 0.2): np.random.default_rng(0).uniform(0, 1, (2, 50))}
+    title = "Terrain-memory benchmark (tiny, cpu): map RMSE along the backward path, 2 seeds"
+    path = tmp_path / "f.png"
+    P.plot_backward_traces(path, traces, [P.PROTOCOLS["P1"]], [0.2], ["a"], title=title)
+    dark = mpimg.imread(path)[..., :3].mean(axis=-1) < 0.5
+    assert not dark[:, :2].any() and not dark[:, -2:].any() and not dark[:2].any()
+    assert dark[: dark.shape[0] // 8].any()  # the title is there, at the top

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import xml.etree.ElementTree as ET
 import zipfile
@@ -249,3 +250,29 @@ def test_constructor_validates_and_metadata_must_be_json(rec):
     assert json.loads(str(rec.to_arrays()["metadata"]))["source"] == "synthetic"
     with pytest.raises(RecordingError, match="not an lf2wb_jax.recording"):
         recording_from_arrays(arrays)
+
+
+def test_protocol_env_is_built_as_evaluation_builds_it(tiny_run_dir):
+    """The viewer's protocol env for a tiny-preset run: its 8 m training lanes are too short for
+    any of P1-P5, so the lane is lengthened exactly as evaluation does (one shared function)."""
+    from envs.terrain import check_lane_fits
+    from lf2wb_jax import evaluate, protocols, train
+
+    env_cfg = train.load_policy(tiny_run_dir).config.env
+    assert env_cfg.terrain.lane_length == 8.0
+    for proto in protocols.get_protocols(None):
+        env = rec_lib.protocol_env(env_cfg, proto, 0.4, "mixed", 3)
+        terrain = env.cfg.terrain
+        check_lane_fits(terrain, proto.forward_s, env_cfg.command.forward_speed[1])
+        assert (terrain.num_levels, terrain.terrain_types, terrain.level_deltas) == (
+            1,
+            ("mixed",),
+            (0.4,),
+        )
+        assert (env.cfg.command.t_forward, env.cfg.command.t_backward) == (
+            proto.forward_s,
+            proto.backward_s,
+        )
+        cfg = evaluate.EvalConfig(deltas=(0.4,), lanes_per_delta=1, terrain_types=("mixed",))
+        ev = evaluate.eval_env_config(env_cfg, proto, dataclasses.replace(cfg, seed=3))
+        assert ev == env.cfg

@@ -59,6 +59,18 @@ def test_standing_tracking_robot_earns_a_positive_step_reward():
     assert np.mean([float(rewards.compute_reward(_inputs(seed=s), old)[0]) for s in range(64)]) < 0
 
 
+def test_tracking_still_pays_while_a_shank_touches():
+    # With one body part on the ground, tracking must still earn more than the contact costs
+    # (else the clip at 0 hides the tracking signal: at collision = -10 body contact doubled in
+    # the first GPU run), and every contact must cost something.
+    cfg = dataclasses.replace(rewards.RewardConfig(), only_positive_rewards=False)
+    clean = float(rewards.compute_reward(_inputs(action_noise=0.0), cfg)[0])
+    kneel = float(rewards.compute_reward(_inputs(action_noise=0.0, body_collisions=1.0), cfg)[0])
+    assert 0.0 < kneel < clean
+    old = dataclasses.replace(cfg, collision=-10.0)
+    assert float(rewards.compute_reward(_inputs(action_noise=0.0, body_collisions=1.0), old)[0]) < 0
+
+
 def test_alive_steps_never_score_below_zero_and_termination_always_costs():
     cfg = rewards.RewardConfig()
     # A robot failing every term (no tracking, tilted, colliding, jerky) still scores >= 0 alive...

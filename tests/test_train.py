@@ -21,6 +21,22 @@ from tests.fixtures_train import fake_train_config
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _run_python(code, *args, **env_vars):
+    """Run `code` in a fresh CPU Python process at the repo root; fail with its output."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", **env_vars)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run(
+        [sys.executable, "-c", code, *map(str, args)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    return out
+
+
 def _final_policy(run_dir):
     return ckpt.restore_policy(Path(run_dir) / CHECKPOINT_DIR)
 
@@ -150,20 +166,10 @@ _TWO_DEVICES = textwrap.dedent(
 
 def test_two_devices_match_one_device(fake_trainer, tmp_path):
     """The same 8 envs split over 2 (forced host) devices give the 1-device update."""
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
-    )
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     out_file = tmp_path / "two.npz"
-    out = subprocess.run(
-        [sys.executable, "-c", _TWO_DEVICES, str(tmp_path), str(out_file)],
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
+    _run_python(
+        _TWO_DEVICES, tmp_path, out_file, XLA_FLAGS="--xla_force_host_platform_device_count=2"
     )
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     state = fake_trainer.init(jax.random.PRNGKey(0))
     update = fake_trainer.compile_update(state)
     for _ in range(2):
@@ -255,17 +261,7 @@ def test_compact_checkpoint_resumes_in_a_fresh_process(fake_trainer, tmp_path):
     steps_per_update = cfg.ppo.num_epochs * cfg.ppo.num_minibatches
     assert _adam_counts(at2) == [2 * steps_per_update] * 2  # estimator and actor-critic
     shutil.rmtree(tmp_path / "c" / CHECKPOINT_DIR)  # the full TrainState stays behind
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    out = subprocess.run(
-        [sys.executable, "-c", _RESUME_COMPACT, str(tmp_path / "c")],
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    out = _run_python(_RESUME_COMPACT, tmp_path / "c")
     assert "compact checkpoint" in out.stdout and "not bit-exact" in out.stdout
     rows = read_metrics(tmp_path / "c")
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
@@ -346,4 +342,22 @@ def test_compact_restore_restarts_envs_on_their_saved_lanes(tiny_trainer, tmp_pa
     )
     np.testing.assert_allclose(info["start"], starts, atol=1e-6)
     for x, y in zip(jax.tree.leaves(restored.params), jax.tree.leaves(state.params), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_policy_loads_from_a_relative_compact_only_run_dir(fake_trainer, tmp_path, monkeypatch):
+    """`python -m lf2wb_jax.evaluate pretrained/deltanet`: a relative path, compact/ only."""
+    import shutil
+
+    from lf2wb_jax.train import load_policy
+
+    run_dir = train(
+        fake_train_config(tmp_path / "rel", **{"run.iterations": 2}), trainer=fake_trainer
+    )
+    full = load_policy(run_dir)
+    shutil.rmtree(run_dir / CHECKPOINT_DIR)
+    monkeypatch.chdir(tmp_path)
+    policy = load_policy("rel")
+    assert policy.step == 2 and policy.path.name == "compact"
+    for x, y in zip(jax.tree.leaves(policy.params), jax.tree.leaves(full.params), strict=True):
         np.testing.assert_array_equal(x, y)

@@ -14,7 +14,7 @@ import pytest
 import zstandard
 
 from lf2wb_jax import viewer
-from lf2wb_jax.recording import DRAWABLE_GEOM_TYPES
+from lf2wb_jax.recording import DRAWABLE_GEOM_TYPES, load_recording
 from tests.test_recording import _quat_to_mat, synthetic_recording
 
 G = mujoco.mjtGeom
@@ -287,3 +287,71 @@ def _wait_for_change(canvas, crop, before: np.ndarray, deadline: float) -> np.nd
         shot = _shot(canvas, crop)
         if (np.abs(shot - before).max(-1) > 30).mean() > 0.002 or time.monotonic() > deadline:
             return shot
+
+
+@pytest.mark.slow
+def test_cli_records_a_protocol_episode_of_a_tiny_preset_run(tiny_run_dir, tmp_path, capsys):
+    """The Quickstart's own run in the viewer: P1 on a tiny-preset checkpoint (whose 8 m training
+    lanes cannot hold P1's 10 s forward phase) is rolled out, recorded and replayable."""
+    out = tmp_path / "p1.npz"
+    args = viewer.ViewerArgs(
+        run_dir=tiny_run_dir, protocol="P1", delta=0.4, record=out, no_serve=True
+    )
+    viewer.main(args)
+    assert f"recording saved to {out}" in capsys.readouterr().out
+    rec = load_recording(out)
+    assert rec.metadata["source"] == "policy" and rec.metadata["protocol"] == "P1 (F10s->B10s)"
+    assert rec.metadata["run_dir"] == str(tiny_run_dir) and rec.metadata["checkpoint_step"] == 1
+    assert rec.map_pred is not None and rec.map_pred.shape == rec.map_true.shape
+    # Frame t is the state after step t: the whole 20 s protocol unless the episode ended early.
+    assert rec.num_frames == (1000 if rec.done_step < 0 else rec.done_step + 1)
+    assert rec.phase[0] == 0 and (rec.num_frames <= 500 or rec.phase[-1] == 1)
+    # The robot starts on the lengthened lane's pad: the recorded terrain holds it.
+    x0 = rec.base_pos[0, 0]
+    assert (
+        rec.terrain_origin[0] <= x0 <= rec.terrain_origin[0] + rec.terrain_heights.shape[1] * 0.05
+    )
+
+
+def test_no_serve_is_a_single_flag(tmp_path, capsys):
+    import tyro
+
+    with pytest.raises(SystemExit):
+        tyro.cli(viewer.ViewerArgs, args=["--help"])
+    help_text = capsys.readouterr().out
+    assert "--no-serve" in help_text and "--no-no-serve" not in help_text
+    args = tyro.cli(viewer.ViewerArgs, args=["--no-serve", "--record", str(tmp_path / "a.npz")])
+    assert args.no_serve and args.host == "127.0.0.1"
+    with pytest.raises(SystemExit) as err:
+        tyro.cli(viewer.ViewerArgs, args=["--no-no-serve"])
+    assert err.value.code == 2
+
+
+def test_the_viewer_binds_loopback_by_default_and_says_how_to_expose_it(rec, capsys):
+    import inspect
+
+    assert viewer.ViewerArgs().host == viewer.DEFAULT_HOST == "127.0.0.1"
+    assert inspect.signature(viewer.serve).parameters["host"].default == "127.0.0.1"
+    port = viewer.free_port()
+    server, _ = viewer.serve(rec, port=port)
+    try:
+        assert server.get_host() == "127.0.0.1"
+    finally:
+        server.stop()
+    out = capsys.readouterr().out
+    assert f"http://127.0.0.1:{port}" in out and "--host 0.0.0.0" in out
+    assert "only this machine" in out and f"ssh -L {port}:localhost:{port}" in out
+    exposed = "\n".join(viewer.address_lines("0.0.0.0", 8080))
+    assert "exposed to the network" in exposed and "--host 127.0.0.1" in exposed
+    assert viewer.is_loopback("localhost") and viewer.is_loopback("::1")
+    assert not viewer.is_loopback("0.0.0.0") and not viewer.is_loopback("192.168.1.4")
+
+
+def test_an_unreadable_replay_file_is_one_line(tmp_path, capsys):
+    bad = tmp_path / "notes.npz"
+    bad.write_text("not a recording")
+    with pytest.raises(SystemExit) as err:
+        viewer.main(viewer.ViewerArgs(replay=bad))
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert err.value.code == 2 and len(lines) == 1
+    assert lines[0].startswith(f"viewer: error: {bad}: not a readable .npz recording")

@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# Issue 17 at full size in one GPU call, about 5.5 minutes of one H100 (7 with margins; how it
+# was estimated: docs/memory.md): the terrain-memory benchmark with 3 seeds per backbone, the
+# pauses and the recall curve (notebook 01 runs it), the estimator's training-side cost over
+# horizons 80-640 (bench_estimator --part train) and notebook 02 (which reuses notebook 01's
+# estimators). docs/memory.md explains every output.
+#
+#   bash benchmarks/memory_gpu.sh OUT_DIR        # on the GPU machine, from the repository root
+#
+# Into OUT_DIR (3 files): memory_gpu.tgz (extract at the repository root: docs/img/nb0*_*.png,
+# docs/tables/nb0*_*.md|csv, docs/tables/bench_estimator_train_gpu.md, and the raw outputs under
+# runs/memory_gpu/), memory_gpu_log.txt (everything printed, with timings) and
+# memory_gpu_summary.md (the tables, for a first look). Each part runs under a time limit cut to
+# what is left of MEMORY_GPU_BUDGET_S (default 530 s after the install), so a part that runs
+# long costs the parts after it, never the bundle. MEMORY_GPU_SIZE=tiny runs the same steps at
+# the CPU sizes (a smoke test of this script; nothing is written to docs/ then).
+set -u
+OUT=${1:?usage: bash benchmarks/memory_gpu.sh OUT_DIR}
+BUDGET_S=${MEMORY_GPU_BUDGET_S:-530}
+SIZE=${MEMORY_GPU_SIZE:-full}
+RESERVE_S=15 # kept for bundling
+mkdir -p "$OUT"
+OUT=$(cd "$OUT" && pwd)
+RAW=runs/memory_gpu # raw outputs, inside the repository so the tar carries repo-relative paths
+rm -rf "$RAW" && mkdir -p "$RAW" docs/img docs/tables
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+export LF2WB_NOTEBOOK_SIZE=$SIZE LF2WB_NOTEBOOK_OUT=$PWD/$RAW LF2WB_JAX_CACHE=/tmp/memory_gpu_jax
+EST_TABLE=docs/tables/bench_estimator_train_gpu.md
+[ "$SIZE" = full ] || EST_TABLE=$RAW/bench_estimator_train_$SIZE.md
+log=$OUT/memory_gpu_log.txt
+: >"$log"
+t_start=$(date +%s)
+
+step() { # step NAME LIMIT_S CMD...: run with min(LIMIT_S, what is left) seconds; keep going on failure
+  local name=$1 limit=$2 left
+  shift 2
+  left=$((BUDGET_S - RESERVE_S - ($(date +%s) - t_start)))
+  ((left < limit)) && limit=$left
+  if ((limit < 20)); then
+    echo "=== $name skipped: ${left}s left of the budget" | tee -a "$log"
+    return
+  fi
+  echo "=== $name ($(date +%T), limit ${limit}s, $(($(date +%s) - t_start))s into the run)" | tee -a "$log"
+  local t0
+  t0=$(date +%s)
+  timeout "$limit" "$@" >>"$log" 2>&1
+  local rc=$?
+  echo "=== $name exited $rc after $(($(date +%s) - t0))s" | tee -a "$log"
+}
+
+{
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
+  python -c "import jax, flax; print('jax', jax.__version__, 'flax', flax.__version__, jax.devices())" 2>&1 | tail -1
+  git log -1 --format='commit %H %s' 2>/dev/null
+  git status --short 2>/dev/null | head -40
+} | tee -a "$log"
+
+# 1. The memory benchmark (seeds, pauses, recall) through notebook 01: ~3.6 min (4.9 with margins).
+step notebook01 360 python notebooks/01_backbones_terrain_memory.py
+# 2. fwd+bwd time and memory per backbone, Transformer-XL over horizons 80-640: ~0.9 min (1.2).
+step estimator 120 python benchmarks/bench_estimator.py --size "$SIZE" --part train --out "$EST_TABLE"
+# 3. Forgetting and overload (10-60 s forward), reusing notebook 01's estimators: ~0.5 min (0.6).
+step notebook02 120 python notebooks/02_forgetting_and_overload.py
+
+# Bundle: docs-ready files at their repository paths, raw outputs without the estimators.
+{
+  for f in "$RAW"/01_backbones_terrain_memory/memory_bench.md "$EST_TABLE" \
+    "$RAW"/02_forgetting_and_overload/summary.md "$RAW"/*/discussion.md; do
+    [ -f "$f" ] && printf '\n<!-- %s -->\n' "$f" && cat "$f"
+  done
+} >"$OUT/memory_gpu_summary.md" 2>/dev/null
+tar -czf "$OUT/memory_gpu.tgz" --exclude='*.msgpack' --exclude='*.ipynb' \
+  $([ "$SIZE" = full ] && ls docs/img/nb0[12]_*.png docs/tables/nb0[12]_* "$EST_TABLE" 2>/dev/null) \
+  "$RAW" 2>>"$log"
+echo "=== total $(($(date +%s) - t_start))s; $(ls -l "$OUT" | tail -n +2 | wc -l) files in $OUT" | tee -a "$log"
+ls -l "$OUT" | tee -a "$log"
