@@ -401,7 +401,7 @@ def evaluate_run(
     try:
         policy = load_policy(path)
     except FileNotFoundError as err:
-        raise FileNotFoundError(f"{path}: no complete checkpoint found ({err})") from None
+        raise FileNotFoundError(f"{path}: {err}") from None  # err names the checkpoint dir
     log(f"{path}: {policy.config.backbone} policy, checkpoint step {policy.step}")
     return policy, evaluate_policy(policy, cfg, log, make_env, progress)
 

@@ -503,9 +503,15 @@ def record_scripted(
     terrain = terrain_lib.generate_lane(terrain_cfg, delta, terrain_type, seed)
     lane_cfg = terrain_lib.single_lane_config(terrain_cfg, delta, terrain_type, seed)
     start = terrain_lib.lane_start(lane_cfg, 0, 0)
-    episode_fn = jax.jit(scripted.scripted_episode, static_argnums=(3, 4, 5))
+    episode_fn = jax.jit(scripted.scripted_episode, static_argnums=(3, 4, 5, 6))
     ep = episode_fn(
-        jax.random.key(seed), terrain, start, schedule.forward_steps, schedule.backward_steps, cfg
+        jax.random.key(seed),
+        terrain,
+        start,
+        schedule.total_steps,
+        schedule.forward_steps,
+        cfg,
+        schedule.pause_steps,
     )
     q, _ = scripted.synthetic_joints(ep.pose, cfg)
     cam_pos, cam_rot = jax.vmap(lambda p, r: depth_lib.camera_pose(p, r, cfg.camera))(

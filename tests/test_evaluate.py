@@ -369,3 +369,13 @@ def test_a_large_job_on_a_cpu_suggests_smaller_options():
     assert "  the runs side by side go to cmp/ (comparison.md, .csv, ...)" in small
     with pytest.raises(ValueError, match="tracking_settle_s=0.2 s leaves nothing"):
         _cfg(tracking=True, tracking_settle_s=0.2)
+
+
+def test_a_run_without_checkpoints_is_named_once(tmp_path):
+    from lf2wb_jax.evaluate import EvalConfig, evaluate_run
+
+    (tmp_path / "empty" / "checkpoints").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError) as info:
+        evaluate_run(tmp_path / "empty", EvalConfig(trials=1), log=lambda _: None)
+    message = str(info.value)
+    assert message.count("no complete checkpoint") == 1 and "empty" in message, message

@@ -276,3 +276,19 @@ def test_protocol_env_is_built_as_evaluation_builds_it(tiny_run_dir):
         cfg = evaluate.EvalConfig(deltas=(0.4,), lanes_per_delta=1, terrain_types=("mixed",))
         ev = evaluate.eval_env_config(env_cfg, proto, dataclasses.replace(cfg, seed=3))
         assert ev == env.cfg
+
+
+def test_scripted_recording_follows_the_protocol_schedule():
+    """The viewer's scripted walk: forward for the protocol's forward time, then back."""
+    from lf2wb_jax.protocols import Protocol
+
+    proto = Protocol("T", 1.0, 0.6)
+    sched = proto.schedule()
+    rec = rec_lib.record_scripted(proto, delta=0.2, terrain_type="flat")
+    x = np.asarray(rec.base_pos)[:, 0]
+    assert x.shape[0] == sched.total_steps  # 50 + 30 steps, not forward_steps long
+    v = np.diff(x)
+    assert np.all(v[: sched.forward_steps - 1] > 0)  # forward during the forward phase...
+    # ...accelerating until the switch (the scripted speed follows its command with a lag)...
+    assert abs(int(np.argmax(v)) - sched.forward_steps) <= 2
+    assert v[-1] < 0 and x[-1] < x.max() - 0.02  # ...then backward
