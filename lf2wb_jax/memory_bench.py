@@ -517,12 +517,10 @@ def map_target(elevation: jax.Array, clip: float | None) -> jax.Array:
 def estimator_loss(
     out: est_lib.EstimatorOutput, target_map: jax.Array, base_vel: jax.Array, cfg: BenchConfig
 ) -> tuple[jax.Array, jax.Array]:
-    """The trainer's L_est (`ppo`): (lambda_m |m_hat - m|^2 + lambda_v |v_hat - v|^2, squared
-    norms averaged over steps; the map's per-cell MSE) for out [..., H_m, W_m] / [..., 3]."""
-    map_sq = jnp.sum(jnp.square(out.map - target_map), axis=(-2, -1))
-    vel_sq = jnp.sum(jnp.square(out.base_vel - base_vel), axis=-1)
-    loss = cfg.map_coef * jnp.mean(map_sq) + cfg.vel_coef * jnp.mean(vel_sq)
-    return loss, jnp.mean(map_sq) / math.prod(target_map.shape[-2:])
+    """The trainer's L_est (`est_lib.squared_norm_loss`, as `ppo` uses it) and the map's per-cell
+    MSE, for out [..., H_m, W_m] / [..., 3]."""
+    loss, terms = est_lib.squared_norm_loss(out, target_map, base_vel, cfg.map_coef, cfg.vel_coef)
+    return loss, terms["map_mse"]
 
 
 def make_train_step(est: Any, cfg: BenchConfig, length: int) -> Callable:

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
@@ -36,6 +35,8 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from lf2wb_jax import normalizer as nz
+from networks.actor_critic import critic_extras
+from networks.estimator import squared_norm_loss
 
 ENV_AXIS = "envs"
 DEPLOYABLE_KEYS = ("proprio", "depth", "depth_age")
@@ -396,8 +397,6 @@ def policy_values(
 
 def critic_value(nets: Networks, params: Any, nobs: dict) -> jax.Array:
     """V(privileged map, base velocity, proprio, physical params, contact and clock) [..]."""
-    from networks.actor_critic import critic_extras
-
     priv = nobs["privileged"]
     return nets.actor_critic.critic(
         params["actor_critic"],
@@ -594,11 +593,10 @@ def minibatch_loss(
     )
     priv = batch.obs["privileged"]
     map_target = jnp.clip(priv["map"], -cfg.map_target_clip, cfg.map_target_clip)
-    map_sq = jnp.sum(jnp.square(est_out.map - map_target), axis=(-2, -1))  # |m_hat - m|^2
-    vel_sq = jnp.sum(jnp.square(est_out.base_vel - priv["base_vel"]), axis=-1)  # |v_hat - v|^2
-    est_loss = cfg.map_coef * jnp.mean(map_sq) + cfg.vel_coef * jnp.mean(vel_sq)
-    map_mse = jnp.mean(map_sq) / math.prod(map_target.shape[-2:])
-    vel_mse = jnp.mean(vel_sq) / priv["base_vel"].shape[-1]
+    est_loss, est_terms = squared_norm_loss(
+        est_out, map_target, priv["base_vel"], cfg.map_coef, cfg.vel_coef
+    )
+    map_mse, vel_mse = est_terms["map_mse"], est_terms["vel_mse"]
     total = (
         terms.policy
         + cfg.value_coef * terms.value

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
@@ -348,6 +349,26 @@ def estimator_loss(
         mean = lambda x: jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)
     metrics = {"map_mse": mean(map_err), "vel_mse": mean(vel_err)}
     return map_weight * metrics["map_mse"] + vel_weight * metrics["vel_mse"], metrics
+
+
+def squared_norm_loss(
+    out: EstimatorOutput,
+    map_target: Array,
+    vel_target: Array,
+    map_weight: float = 1.0,
+    vel_weight: float = 1.0,
+) -> tuple[Array, dict[str, Array]]:
+    """The paper's L_est = map_weight |m_hat - m|^2 + vel_weight |v_hat - v|^2: squared norms
+    summed over the map cells [..., H_m, W_m] and velocity components [..., 3], averaged over the
+    leading dims. Returns (loss, {"map_mse", "vel_mse"}: per-element means, for logging)."""
+    map_sq = jnp.sum(jnp.square(out.map - map_target), axis=(-2, -1))
+    vel_sq = jnp.sum(jnp.square(out.base_vel - vel_target), axis=-1)
+    loss = map_weight * jnp.mean(map_sq) + vel_weight * jnp.mean(vel_sq)
+    metrics = {
+        "map_mse": jnp.mean(map_sq) / math.prod(map_target.shape[-2:]),
+        "vel_mse": jnp.mean(vel_sq) / vel_target.shape[-1],
+    }
+    return loss, metrics
 
 
 def example_obs(
