@@ -5,7 +5,7 @@
 # tarball (config, metrics, the newest compact checkpoint, the log, the curve), split into
 # 15 MiB parts because files come back at 16 MiB at most.
 #
-#   bash benchmarks/gpu_train.sh compare MIN         two schedules side by side on one GPU, from scratch
+#   bash benchmarks/gpu_train.sh compare MIN [ARGS]  schedules side by side on one GPU (ARMS="4096:64 1024:16")
 #   bash benchmarks/gpu_train.sh start MIN [ARGS]    a fresh paper-preset run (runs/deltanet)
 #   bash benchmarks/gpu_train.sh continue MIN [ARGS] resume runs/deltanet (this machine, if warm) or
 #                                                    pretrained/deltanet (the committed compact one)
@@ -49,14 +49,22 @@ train() {  # train NAME MIN [ARGS]: a paper-preset run in $RUNS/NAME with a wall
 case $mode in
   compare)
     minutes=${1:?minutes}
-    # Two processes share the GPU evenly: each gets about half of it, so the comparison is of
-    # learning per env step at equal GPU share; each run's own iteration time is in its metrics.
-    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45
-    train a "$minutes" --ppo.num-envs 4096 --ppo.num-minibatches 64 > /dev/null &
-    train b "$minutes" --ppo.num-envs 2048 --ppo.num-minibatches 32 > /dev/null &
+    shift
+    # Arms as ENVS:MINIBATCHES (same minibatch size, 64 envs x 320 steps, and the same gradient
+    # steps per M env steps); ARGS go to every arm (e.g. --init-from pretrained/deltanet).
+    # The processes share the GPU: the comparison is of learning per env step and per minute at
+    # an equal share; each run's own iteration time is in its metrics.
+    read -r -a arms <<<"${ARMS:-4096:64 1024:16}"
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / ${#arms[@]}, 2))")
+    names=()
+    for arm in "${arms[@]}"; do
+      name=e${arm%%:*}
+      names+=("$name")
+      train "$name" "$minutes" --ppo.num-envs "${arm%%:*}" --ppo.num-minibatches "${arm##*:}" \
+        "$@" >/dev/null &
+    done
     wait
-    pack a
-    pack b
+    for name in "${names[@]}"; do pack "$name"; done
     ;;
   start)
     minutes=${1:?minutes}
