@@ -49,17 +49,20 @@ print(f"size={SIZE}  device={nb.device_label()}  outputs in {OUT}")
 # %% [markdown]
 # ## Sizes
 #
-# `full`: the paper's estimator (d_model 128, 2 layers, 4 heads), 4096 environments, $K=320$,
+# `full`: the paper's estimator (d_model 128, 2 layers, 4 heads), 1024 environments, $K=320$,
 # horizons 80-640 steps (1.6-12.8 s at 50 Hz), and the operator at the RL shape and at a long
 # sequence. `tiny`: the tiny estimator, 8 environments, $K=32$, horizons 8 and 64, DeltaNet against
 # Transformer-XL only (the contrast the question is about), one small operator shape and two
 # chunk sizes (each measured program is one more compilation, which is what costs on a CPU). CPU
 # timings say little about a GPU; the *shape* of the curves (flat vs growing) is the point.
+# 1024 and not the paper's 4096 environments, as in `bench_estimator --size full`: the fwd+bwd
+# of all 4096 x 320 steps at once needs 76-311 GB (beyond one 80 GB card; the trainer replays
+# 64-env minibatches), and a quarter of it keeps every backbone on the card.
 
 # %%
 if SIZE == "full":
     KINDS = bb.BACKBONES
-    BATCH, WINDOW, HORIZONS, REPS = 4096, 320, (80, 160, 240, 320, 640), 10
+    BATCH, WINDOW, HORIZONS, REPS = be.SIZES["full"]["envs"], 320, (80, 160, 240, 320, 640), 10
     OP_SHAPES = [bd.Shape("RL", 4096, 320, 4, 32, 32), bd.Shape("long", 8, 4096, 8, 64, 64)]
     CHUNKS = (8, 16, 32, 64, 128)
 else:
