@@ -27,13 +27,14 @@ RUNS=${RUNS:-/tmp/runs}
 mkdir -p "$OUT" "$RUNS"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee "$OUT/device.txt" || true
 
-pack() {  # pack NAME: the run's config, metrics, newest compact checkpoint, log and curve
+pack() {  # pack NAME: the run's config, metrics (and earlier stages'), newest compact checkpoint,
+  # log and curve
   local name=$1 dir=$RUNS/$1
   python3 -m lf2wb_jax.curves "$dir" --out "$dir/curves.png" || true
   local step
   step=$(ls "$dir/compact" | grep -E '^[0-9]+$' | sort -n | tail -1)
   tar czf "$RUNS/$name.tgz" -C "$dir" config.json metrics.jsonl curves.png "compact/$step" \
-    $(cd "$dir" && ls ./*.log 2>/dev/null || true)
+    $(cd "$dir" && ls ./*.log ./history.jsonl 2>/dev/null || true)
   split -b 15m -d "$RUNS/$name.tgz" "$OUT/$name.tgz."
   ls -la "$OUT"
 }

@@ -1,16 +1,18 @@
-"""Learning curves of a run: `python -m lf2wb_jax.curves RUN_DIR [--out PNG]`.
+"""Learning curves of runs: `python -m lf2wb_jax.curves RUN_DIR [RUN_DIR ...] [--out PNG]`.
 
-Reads RUN_DIR/metrics.jsonl (one row per iteration, resumed segments included) and plots reward
-per step, finished-episode length, mean terrain level, the estimator's map error and the backward
-progress against env steps, plus the reward against training minutes (the sum of iteration times: compiles and
-machine starts excluded).
+Reads RUN_DIR/metrics.jsonl (one row per iteration, resumed segments included) and, for a run
+warm-started with `--init-from`, the stages before it (RUN_DIR/history.jsonl, written by the
+trainer), and plots reward per step, finished-episode length, mean terrain level, the
+estimator's map error and the backward progress against env steps, plus the reward against
+training minutes (the sum of iteration times: compiles and machine starts excluded), all
+summed over the stages. Several run directories are overlaid (a schedule comparison).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,7 @@ PANELS: tuple[tuple[str, str], ...] = (
     ("loss/map_mse", "estimator map MSE (m^2 per cell)"),
     ("env/backward_progress", "backward progress (m, mean over envs and steps)"),
 )
+STAGE_KEY = "history/stage"  # index of the run (0 = the first warm-start source) a row is from
 
 
 def training_minutes(rows: Sequence[dict]) -> np.ndarray:
@@ -29,36 +32,69 @@ def training_minutes(rows: Sequence[dict]) -> np.ndarray:
     return np.cumsum([r.get("time/iteration_s", 0.0) for r in rows]) / 60.0
 
 
-def plot_curves(rows: Sequence[dict], out: str | Path, title: str = "") -> Path:
-    """Write the learning-curve PNG of metrics `rows` to `out`; returns the path."""
+def cumulative_env_steps(rows: Sequence[dict]) -> np.ndarray:
+    """Env steps after each row [R], summed over stages: each stage's count restarts at 0, so a
+    stage's rows are offset by the previous stage's last count."""
+    out, offset, last, stage = [], 0.0, 0.0, None
+    for r in rows:
+        if r.get(STAGE_KEY) != stage:
+            offset, stage = offset + last, r.get(STAGE_KEY)
+        last = float(r["env_steps"])
+        out.append(offset + last)
+    return np.array(out, float)
+
+
+def stage_starts(rows: Sequence[dict]) -> list[int]:
+    """Row indices where a new stage begins (after the first row)."""
+    return [i for i in range(1, len(rows)) if rows[i].get(STAGE_KEY) != rows[i - 1].get(STAGE_KEY)]
+
+
+def plot_curves(
+    rows: Sequence[dict] | Mapping[str, Sequence[dict]], out: str | Path, title: str = ""
+) -> Path:
+    """Write the learning-curve PNG of metrics `rows` (or {label: rows}, overlaid) to `out`."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    if not rows:
-        raise ValueError("no metrics rows to plot (is metrics.jsonl empty?)")
-    steps = np.array([r["env_steps"] for r in rows], float) / 1e6
+    runs = dict(rows) if isinstance(rows, Mapping) else {"": rows}
+    empty = [label or "the run" for label, run in runs.items() if not run]
+    if empty:
+        raise ValueError(f"no metrics rows to plot for {empty[0]} (is metrics.jsonl empty?)")
     fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), constrained_layout=True)
-    for ax, (key, label) in zip(axes.flat, PANELS, strict=False):
-        values = np.array([r.get(key, np.nan) for r in rows], float)
-        if key == "episode/length":  # rows of windows where no episode ended carry no length
-            keep = np.array([r.get("episode/count", 0.0) > 0 for r in rows])
-            values = np.where(keep, values, np.nan)
-        ax.plot(steps, values, lw=1.2)
-        ax.set_title(label, fontsize=10)
-        ax.set_xlabel("env steps (millions)")
+    for i, (label, run) in enumerate(runs.items()):
+        color = f"C{i}"
+        steps = cumulative_env_steps(run) / 1e6
+        for ax, (key, name) in zip(axes.flat, PANELS, strict=False):
+            values = np.array([r.get(key, np.nan) for r in run], float)
+            if key == "episode/length":  # rows of windows where no episode ended carry no length
+                keep = np.array([r.get("episode/count", 0.0) > 0 for r in run])
+                values = np.where(keep, values, np.nan)
+            ax.plot(steps, values, lw=1.2, color=color, label=label or None)
+            for j in stage_starts(run):  # where a warm-started stage begins
+                ax.axvline(steps[j - 1], color=color, ls=":", lw=0.8)
+            ax.set_title(name, fontsize=10)
+            ax.set_xlabel("env steps (millions)")
+        reward = [r.get("rollout/reward_per_step", np.nan) for r in run]
+        axes.flat[-1].plot(training_minutes(run), reward, color=color, label=label or None)
+    axes.flat[-1].set_title("reward per step", fontsize=10)
+    axes.flat[-1].set_xlabel("training minutes (iterations only)")
+    for ax in axes.flat:
         ax.grid(alpha=0.3)
-    ax = axes.flat[-1]
-    ax.plot(training_minutes(rows), [r.get("rollout/reward_per_step", np.nan) for r in rows])
-    ax.set_title("reward per step", fontsize=10)
-    ax.set_xlabel("training minutes (iterations only)")
-    ax.grid(alpha=0.3)
+    if len(runs) > 1:
+        axes.flat[0].legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=11)
+    return _save(fig, out)
+
+
+def _save(fig, out: str | Path) -> Path:  # noqa: ANN001 (a matplotlib Figure)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
+    import matplotlib.pyplot as plt
+
     plt.close(fig)
     return out
 
@@ -72,7 +108,7 @@ def plot_reward_terms(rows: Sequence[dict], out: str | Path, title: str = "") ->
 
     if not rows:
         raise ValueError("no metrics rows to plot (is metrics.jsonl empty?)")
-    steps = np.array([r["env_steps"] for r in rows], float) / 1e6
+    steps = cumulative_env_steps(rows) / 1e6
     dt = 0.02  # s per control step: the env's metrics are per-step contributions
     terms = sorted(k for k in rows[0] if k.startswith("env/reward/"))
     fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
@@ -85,33 +121,32 @@ def plot_reward_terms(rows: Sequence[dict], out: str | Path, title: str = "") ->
     ax.legend(fontsize=8, ncol=2)
     ax.grid(alpha=0.3)
     ax.set_title(title or "reward terms (before the clip at 0)", fontsize=10)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """Command line: plot RUN_DIR's metrics to --out (default RUN_DIR/curves.png)."""
-    from lf2wb_jax.train import read_metrics
+    """Command line: plot the runs' metrics (with their earlier stages) to --out."""
+    from lf2wb_jax.train import read_history
 
     parser = argparse.ArgumentParser(prog="python -m lf2wb_jax.curves", description=__doc__)
-    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR")
     parser.add_argument("--out", type=Path, default=None, help="PNG path (RUN_DIR/curves.png)")
     parser.add_argument("--title", default=None)
     parser.add_argument("--terms", type=Path, default=None, help="also plot the reward terms here")
     args = parser.parse_args(argv)
-    if not (args.run_dir / "metrics.jsonl").is_file():
-        print(f"curves: error: no metrics.jsonl in {args.run_dir}", file=sys.stderr)
-        raise SystemExit(2)
-    rows = read_metrics(args.run_dir)
-    out = plot_curves(
-        rows, args.out or args.run_dir / "curves.png", args.title or str(args.run_dir)
-    )
+    for run_dir in args.run_dirs:
+        if not (run_dir / "metrics.jsonl").is_file():
+            print(f"curves: error: no metrics.jsonl in {run_dir}", file=sys.stderr)
+            raise SystemExit(2)
+    if len(args.run_dirs) > 1 and (args.out is None or args.terms is not None):
+        parser.error("several RUN_DIRs: pass --out for the overlay (and no --terms)")
+    runs = {str(d): read_history(d) for d in args.run_dirs}
+    first = args.run_dirs[0]
+    rows = runs if len(runs) > 1 else runs[str(first)]
+    out = plot_curves(rows, args.out or first / "curves.png", args.title or " vs ".join(runs))
     print(f"wrote {out}")
     if args.terms is not None:
-        print(f"wrote {plot_reward_terms(rows, args.terms)}")
+        print(f"wrote {plot_reward_terms(runs[str(first)], args.terms)}")
 
 
 if __name__ == "__main__":

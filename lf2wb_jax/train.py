@@ -39,6 +39,7 @@ from lf2wb_jax.sharding import initialize_distributed, is_main_process, make_mes
 CHECKPOINT_DIR = "checkpoints"
 COMPACT_DIR = "compact"
 METRICS_FILE = "metrics.jsonl"
+HISTORY_FILE = "history.jsonl"  # the metrics of the runs a warm-started run descends from
 CONFIG_FILE = "config.json"
 
 
@@ -222,6 +223,26 @@ def read_metrics(run_dir: str | Path) -> list[dict[str, float]]:
     return _jsonl_rows((Path(run_dir) / METRICS_FILE).read_text())
 
 
+def read_history(run_dir: str | Path) -> list[dict[str, float]]:
+    """A run's metrics after those of the runs it was warm-started from (`--init-from`, in
+    order), each row tagged with its stage index under `curves.STAGE_KEY`."""
+    from lf2wb_jax.curves import STAGE_KEY
+
+    path = Path(run_dir) / HISTORY_FILE
+    before = _jsonl_rows(path.read_text()) if path.is_file() else []
+    stage = int(before[-1][STAGE_KEY]) + 1 if before else 0
+    return before + [{**r, STAGE_KEY: stage} for r in read_metrics(run_dir)]
+
+
+def _record_history(run_dir: Path, source: Path) -> None:
+    """Write `source`'s history (its metrics and their ancestors') into `run_dir`, atomically;
+    nothing when `source` is a checkpoint outside any run directory with metrics."""
+    runs = [d for d in (source, *source.parents[:3]) if (d / METRICS_FILE).is_file()]
+    if runs:
+        text = "".join(json.dumps(r) + "\n" for r in read_history(runs[0]))
+        _replace_file(run_dir / HISTORY_FILE, lambda tmp: tmp.write_text(text))
+
+
 def check_finite(metrics: dict[str, float], iteration: int) -> None:
     """Raise TrainingDiverged naming the first non-finite loss / parameter / physics quantity."""
     for key in ("env/physics_finite", "params/finite"):
@@ -396,6 +417,7 @@ def train(
         if cfg.run.init_from is not None:
             state = warm_start(state, cfg.run.init_from)
             if main:
+                _record_history(run_dir, Path(cfg.run.init_from))
                 print(f"initialised parameters and normaliser from {cfg.run.init_from}")
     else:
         state, start = _restore_newest(trainer, cfg, key, run_dir, points, damaged)

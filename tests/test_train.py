@@ -276,7 +276,8 @@ def test_compact_checkpoint_resumes_in_a_fresh_process(fake_trainer, tmp_path):
 
 def test_init_from_warm_starts_a_run_with_another_env_config(fake_trainer, tmp_path):
     from lf2wb_jax import ppo
-    from lf2wb_jax.train import build_trainer, load_policy, warm_start
+    from lf2wb_jax.curves import STAGE_KEY, cumulative_env_steps, stage_starts
+    from lf2wb_jax.train import build_trainer, load_policy, read_history, warm_start
     from tests.fixtures_train import make_fake
 
     source = train(fake_train_config(tmp_path / "a", **{"run.iterations": 2}), trainer=fake_trainer)
@@ -293,6 +294,20 @@ def test_init_from_warm_starts_a_run_with_another_env_config(fake_trainer, tmp_p
     np.testing.assert_array_equal(start.normaliser.count, trained.normaliser.count)
     run_dir = train(staged, trainer=trainer)
     assert [r["iteration"] for r in read_metrics(run_dir)] == [1]
+    # The source's metrics travel with the new run as its first stage, and a third stage
+    # warm-started from it sees both before its own.
+    history = read_history(run_dir)
+    assert [(r["iteration"], r[STAGE_KEY]) for r in history] == [(1, 0), (2, 0), (1, 1)]
+    assert history[0] == {**read_metrics(source)[0], STAGE_KEY: 0}
+    third = fake_train_config(
+        tmp_path / "c", **{"run.iterations": 1, "run.init_from": str(run_dir)}
+    )
+    history3 = read_history(train(third, trainer=fake_trainer))
+    assert [r[STAGE_KEY] for r in history3] == [0, 0, 1, 2]
+    steps = cumulative_env_steps(history3)  # each stage's count continues the one before
+    per_iter = staged.env_steps_per_iteration
+    np.testing.assert_array_equal(steps, [per_iter, 2 * per_iter, 3 * per_iter, 4 * per_iter])
+    assert stage_starts(history3) == [2, 3]
     steps_per_update = staged.ppo.num_epochs * staged.ppo.num_minibatches
     assert _adam_counts(_compact(run_dir, 1)) == [steps_per_update] * 2  # a fresh optimiser
     # Networks of another shape are refused, naming the parameter.
