@@ -45,3 +45,28 @@ def test_overlay_and_command_line(tmp_path, capsys):
     assert err.value.code == 2 and "no metrics.jsonl" in capsys.readouterr().err
     with pytest.raises(ValueError, match="no metrics rows"):
         curves.plot_curves([], tmp_path / "e.png")
+
+
+def test_schedule_comparison_means_the_rows_before_each_point(tmp_path):
+    from benchmarks.compare_schedules import table, window_mean
+
+    rows = _rows(10)  # 0.1 training minutes per row, reward 0.1 * i
+    x = curves.training_minutes(rows)
+    # Rows with minutes in (0.5 - 0.3, 0.5]: rows 2, 3, 4 (minutes 0.3, 0.4, 0.5).
+    assert window_mean(rows, x, 0.5, 0.3, "rollout/reward_per_step") == pytest.approx(0.3)
+    # Episode lengths only from rows where an episode ended (odd i): rows 3 and 5 of (0.3, 0.6].
+    assert window_mean(rows, x, 0.6, 0.35, "episode/length") == pytest.approx(54.0)
+    assert np.isnan(window_mean(rows, x, 0.5, 0.3, "loss/map_mse"))
+    for name, (envs, mb, n) in {"a": (4096, 64, 10), "b": (1024, 16, 4)}.items():
+        run = tmp_path / name
+        run.mkdir()
+        ppo = {"num_envs": envs, "window_length": 320, "num_epochs": 4, "num_minibatches": mb}
+        (run / "config.json").write_text(json.dumps({"config": {"ppo": ppo}}))
+        text = "".join(json.dumps({**r, "time/env_steps_per_s": 1.0}) + "\n" for r in _rows(n))
+        (run / "metrics.jsonl").write_text(text)
+    out = table([tmp_path / "a", tmp_path / "b"], smooth_min=0.2)
+    assert "| `a` | 4096 x 320 | 4 x 64 | 195 | 10 |" in out
+    assert "| `b` | 1024 x 320 | 4 x 16 | 195 | 4 |" in out
+    assert "at 0.40 training min" in out  # the shorter run's minutes
+    # b at its end: mean reward of rows with minutes in (0.2, 0.4] = rows 2, 3 -> 0.25.
+    assert "| `b` | at its end (0.40 min) | +0.2500 |" in out

@@ -1,0 +1,135 @@
+"""Which PPO schedule learns fastest per GPU minute: a table of runs trained side by side.
+
+    bash benchmarks/gpu_train.sh compare 7.6 --init-from pretrained/deltanet   # on the GPU
+    python benchmarks/compare_schedules.py RUN_A RUN_B --out docs/tables/schedules.md
+
+For each run: its schedule (envs x K, epochs x minibatches, gradient steps per M env steps), its
+throughput, and the learning signals (reward per step, finished-episode length, terrain level,
+backward progress, estimator map MSE) at three points: at the same training minutes for every
+run (the shortest run's), at the same env steps (the fewest any run reached) and at its end.
+Each value is the mean of the rows in the last `--smooth` training minutes before that point,
+since one iteration's statistics are noisy. Training minutes are the sum of iteration times of
+this run (warm-start stages before it are left out), so compile time does not favour either arm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
+
+from lf2wb_jax.curves import training_minutes  # noqa: E402
+from lf2wb_jax.train import read_metrics  # noqa: E402
+
+SIGNALS: tuple[tuple[str, str, str], ...] = (
+    ("rollout/reward_per_step", "reward/step", "{:+.4f}"),
+    ("episode/length", "episode length", "{:.0f}"),
+    ("curriculum/level_mean", "level", "{:.2f}"),
+    ("env/backward_progress", "bwd progress", "{:.3f}"),
+    ("loss/map_mse", "map MSE", "{:.4f}"),
+)
+
+
+def window_mean(rows: list[dict], x: np.ndarray, at: float, width: float, key: str) -> float:
+    """Mean of `key` over the rows with x in (at - width, at] (the last row at or before `at`
+    when none falls inside); NaN where no row has the key."""
+    inside = (x <= at + 1e-9) & (x > at - width)
+    if not inside.any():
+        inside = x == x[x <= at + 1e-9].max() if (x <= at + 1e-9).any() else x == x.min()
+    values = [rows[i].get(key, np.nan) for i in np.flatnonzero(inside)]
+    if key == "episode/length":  # windows where no episode ended carry no length
+        values = [
+            v for v, i in zip(values, np.flatnonzero(inside), strict=True)
+            if rows[i].get("episode/count", 0.0) > 0
+        ]  # fmt: skip
+    values = [v for v in values if np.isfinite(v)]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def schedule(run_dir: Path) -> dict[str, float]:
+    """The PPO schedule of a run's config.json: envs, K, epochs, minibatches, grad steps per M."""
+    ppo = json.loads((run_dir / "config.json").read_text())["config"]["ppo"]
+    envs, k = ppo["num_envs"], ppo["window_length"]
+    grads = ppo["num_epochs"] * ppo["num_minibatches"]
+    return {
+        "envs": envs,
+        "K": k,
+        "epochs": ppo["num_epochs"],
+        "minibatches": ppo["num_minibatches"],
+        "grad_per_M": grads * 1e6 / (envs * k),
+    }
+
+
+def table(run_dirs: list[Path], smooth_min: float) -> str:
+    """The markdown comparison of `run_dirs` (see the module docstring)."""
+    runs = {d: read_metrics(d) for d in run_dirs}
+    for d, rows in runs.items():
+        if not rows:
+            raise ValueError(f"{d}: metrics.jsonl has no rows")
+    minutes = {d: training_minutes(rows) for d, rows in runs.items()}
+    steps = {d: np.array([r["env_steps"] for r in rows], float) for d, rows in runs.items()}
+    same_min = min(m[-1] for m in minutes.values())
+    same_steps = min(s[-1] for s in steps.values())
+    head = (
+        "| run | envs x K | epochs x minibatches | grad steps / M | iterations | env steps (M) "
+        "| training min | env steps/s | s / iteration |"
+    )
+    lines = [head, "|" + "---|" * 9]
+    for d, rows in runs.items():
+        s = schedule(d)
+        rate = np.median([r["time/env_steps_per_s"] for r in rows])
+        it_s = np.median([r["time/iteration_s"] for r in rows])
+        lines.append(
+            f"| `{d.name}` | {s['envs']} x {s['K']} | {s['epochs']} x {s['minibatches']} "
+            f"| {s['grad_per_M']:.0f} | {len(rows)} | {steps[d][-1] / 1e6:.1f} "
+            f"| {minutes[d][-1]:.2f} | {rate:,.0f} | {it_s:.2f} |"
+        )
+    points = (
+        (f"at {same_min:.2f} training min", minutes, same_min, smooth_min, "min"),
+        (f"at {same_steps / 1e6:.1f} M env steps", steps, same_steps, None, "steps"),
+    )
+    out = ["\n".join(lines), ""]
+    sig_head = "| run | point | " + " | ".join(name for _, name, _ in SIGNALS) + " |"
+    sig = [sig_head, "|" + "---|" * (2 + len(SIGNALS))]
+    for d, rows in runs.items():
+        rate_per_min = steps[d][-1] / max(minutes[d][-1], 1e-9)
+        for label, xs, at, width, _ in points:
+            w = width if width is not None else smooth_min * rate_per_min
+            cells = [fmt.format(window_mean(rows, xs[d], at, w, k)) for k, _, fmt in SIGNALS]
+            sig.append(f"| `{d.name}` | {label} | " + " | ".join(cells) + " |")
+        end = minutes[d][-1]
+        cells = [
+            fmt.format(window_mean(rows, minutes[d], end, smooth_min, k)) for k, _, fmt in SIGNALS
+        ]
+        sig.append(f"| `{d.name}` | at its end ({end:.2f} min) | " + " | ".join(cells) + " |")
+    out.append(f"Signals: means over the last {smooth_min:g} training minutes before each point.")
+    out.append("")
+    out.append("\n".join(sig))
+    return "\n".join(out) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command line: print (and with --out write) the comparison table of the run directories."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR")
+    p.add_argument("--smooth", type=float, default=1.0, help="training minutes averaged (1.0)")
+    p.add_argument("--out", type=Path, default=None, help="also write the table here")
+    args = p.parse_args(argv)
+    for d in args.run_dirs:
+        for name in ("metrics.jsonl", "config.json"):
+            if not (d / name).is_file():
+                p.error(f"{d} has no {name} (is it a run directory?)")
+    text = table(args.run_dirs, args.smooth)
+    print(text)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
