@@ -7,9 +7,12 @@ For each run: its schedule (envs x K, epochs x minibatches, gradient steps per M
 throughput, and the learning signals (reward per step, finished-episode length, terrain level,
 backward progress, estimator map MSE) at three points: at the same training minutes for every
 run (the shortest run's), at the same env steps (the fewest any run reached) and at its end.
-Each value is the mean of the rows in the last `--smooth` training minutes before that point,
-since one iteration's statistics are noisy. Training minutes are the sum of iteration times of
-this run (warm-start stages before it are left out), so compile time does not favour either arm.
+Each value is the mean of the rows in the last `--smooth` training minutes before that point
+(at the equal-env-steps point: the env steps the run collects in that many minutes), since one
+iteration's statistics are noisy. Training minutes are the sum of this run's iteration times
+(warm-start stages before it are left out), so compile time does not favour either arm. Arms
+run together on one GPU (`gpu_train.sh compare`) time-share it: their throughput columns are
+measured under that contention, which is the share each arm had, not its speed alone.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ SIGNALS: tuple[tuple[str, str, str], ...] = (
 
 def window_mean(rows: list[dict], x: np.ndarray, at: float, width: float, key: str) -> float:
     """Mean of `key` over the rows with x in (at - width, at] (the last row at or before `at`
-    when none falls inside); NaN where no row has the key."""
+    when none falls inside, the first row when every row is after `at`); NaN if no row has it."""
     inside = (x <= at + 1e-9) & (x > at - width)
     if not inside.any():
         inside = x == x[x <= at + 1e-9].max() if (x <= at + 1e-9).any() else x == x.min()
@@ -77,7 +80,7 @@ def table(run_dirs: list[Path], smooth_min: float) -> str:
     same_steps = min(s[-1] for s in steps.values())
     head = (
         "| run | envs x K | epochs x minibatches | grad steps / M | iterations | env steps (M) "
-        "| training min | env steps/s | s / iteration |"
+        "| training min | env steps/s (shared GPU) | s / iteration (shared GPU) |"
     )
     lines = [head, "|" + "---|" * 9]
     for d, rows in runs.items():
@@ -90,15 +93,15 @@ def table(run_dirs: list[Path], smooth_min: float) -> str:
             f"| {minutes[d][-1]:.2f} | {rate:,.0f} | {it_s:.2f} |"
         )
     points = (
-        (f"at {same_min:.2f} training min", minutes, same_min, smooth_min, "min"),
-        (f"at {same_steps / 1e6:.1f} M env steps", steps, same_steps, None, "steps"),
+        (f"at {same_min:.2f} training min", minutes, same_min, smooth_min),
+        (f"at {same_steps / 1e6:.1f} M env steps", steps, same_steps, None),
     )
     out = ["\n".join(lines), ""]
     sig_head = "| run | point | " + " | ".join(name for _, name, _ in SIGNALS) + " |"
     sig = [sig_head, "|" + "---|" * (2 + len(SIGNALS))]
     for d, rows in runs.items():
         rate_per_min = steps[d][-1] / max(minutes[d][-1], 1e-9)
-        for label, xs, at, width, _ in points:
+        for label, xs, at, width in points:
             w = width if width is not None else smooth_min * rate_per_min
             cells = [fmt.format(window_mean(rows, xs[d], at, w, k)) for k, _, fmt in SIGNALS]
             sig.append(f"| `{d.name}` | {label} | " + " | ".join(cells) + " |")

@@ -2,13 +2,17 @@
 # One GPU device call of training (see docs/training.md, "Training across sessions").
 # Runs from the repository root on the device, with the carried wheels in .whl (from
 # ../shared/tools/gpu_wheels.sh), and leaves in $OUT what the next session needs: for each run a
-# tarball (config, metrics, the newest compact checkpoint, the log, the curve), split into
-# 15 MiB parts because files come back at 16 MiB at most.
+# tarball (config, metrics and history.jsonl, the newest compact checkpoint, the log, the curve),
+# split into 15 MiB parts because files come back at 16 MiB at most; a run that left no
+# checkpoint leaves its log (NAME.log) instead, and the script exits non-zero.
 #
-#   bash benchmarks/gpu_train.sh compare MIN [ARGS]  schedules side by side on one GPU (ARMS="4096:64 1024:16")
+#   bash benchmarks/gpu_train.sh compare MIN [ARGS]  schedules side by side on one GPU, each arm
+#                                                    ENVS:MINIBATCHES (ARMS="4096:64 1024:16")
 #   bash benchmarks/gpu_train.sh start MIN [ARGS]    a fresh paper-preset run (runs/deltanet)
 #   bash benchmarks/gpu_train.sh continue MIN [ARGS] resume runs/deltanet (this machine, if warm) or
-#                                                    pretrained/deltanet (the committed compact one)
+#                                                    pretrained/deltanet (the committed compact one);
+#                                                    ARGS repeat the run's non-preset PPO fields
+#                                                    (e.g. --ppo.num-envs 1024 --ppo.num-minibatches 16)
 #   bash benchmarks/gpu_train.sh eval [ARGS]         evaluate runs/deltanet (ARGS go to evaluate)
 #
 # Locally: cat OUT/NAME.tgz.* | tar xz -C DIR   (then copy DIR into pretrained/deltanet).
@@ -28,8 +32,13 @@ mkdir -p "$OUT" "$RUNS"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee "$OUT/device.txt" || true
 
 pack() {  # pack NAME: the run's config, metrics (and earlier stages'), newest compact checkpoint,
-  # log and curve
+  # log and curve; without a checkpoint, only the log (and return 1)
   local name=$1 dir=$RUNS/$1
+  if [ ! -d "$dir/compact" ]; then
+    echo "$name left no compact checkpoint; its log is $OUT/$name.log" >&2
+    cp "$dir/train.log" "$OUT/$name.log" 2>/dev/null || cp "$RUNS/$name.log" "$OUT/" 2>/dev/null
+    return 1
+  fi
   python3 -m lf2wb_jax.curves "$dir" --out "$dir/curves.png" || true
   local step
   step=$(ls "$dir/compact" | grep -E '^[0-9]+$' | sort -n | tail -1)
@@ -40,11 +49,12 @@ pack() {  # pack NAME: the run's config, metrics (and earlier stages'), newest c
 }
 
 train() {  # train NAME MIN [ARGS]: a paper-preset run in $RUNS/NAME with a wall-clock budget
-  local name=$1 minutes=$2
+  local name=$1 minutes=$2 rc=0
   shift 2
   python3 train.py --preset "$PRESET" --run-dir "$RUNS/$name" --time-budget-min "$minutes" \
-    --run.no-progress --run.checkpoint-every 10 "$@" 2>&1 | tee "$RUNS/$name.log"
+    --run.no-progress --run.checkpoint-every 10 "$@" 2>&1 | tee "$RUNS/$name.log" || rc=$?
   mkdir -p "$RUNS/$name" && mv "$RUNS/$name.log" "$RUNS/$name/train.log"
+  return $rc
 }
 
 case $mode in
@@ -53,19 +63,27 @@ case $mode in
     shift
     # Arms as ENVS:MINIBATCHES (same minibatch size, 64 envs x 320 steps, and the same gradient
     # steps per M env steps); ARGS go to every arm (e.g. --init-from pretrained/deltanet).
-    # The processes share the GPU: the comparison is of learning per env step and per minute at
-    # an equal share; each run's own iteration time is in its metrics.
+    # The processes time-share the GPU (no fairness guarantee; the arm that compiles first runs
+    # alone meanwhile): each run's iteration times in its metrics are measured under contention.
     read -r -a arms <<<"${ARMS:-4096:64 1024:16}"
-    export XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(round(0.9 / ${#arms[@]}, 2))")
-    names=()
+    ((${#arms[@]} >= 1)) || { echo "ARMS is empty" >&2; exit 2; }
     for arm in "${arms[@]}"; do
-      name=e${arm%%:*}
+      [[ $arm =~ ^[0-9]+:[0-9]+$ ]] || { echo "ARMS: '$arm' is not ENVS:MINIBATCHES" >&2; exit 2; }
+    done
+    fraction=$(python3 -c "print(round(0.9 / ${#arms[@]}, 2))")
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=$fraction
+    names=() pids=() status=0
+    for arm in "${arms[@]}"; do
+      name=e${arm%%:*}m${arm##*:}
       names+=("$name")
+      rm -rf "${RUNS:?}/$name"  # a fresh arm on a warm machine too
       train "$name" "$minutes" --ppo.num-envs "${arm%%:*}" --ppo.num-minibatches "${arm##*:}" \
         "$@" >/dev/null &
+      pids+=($!)
     done
-    wait
-    for name in "${names[@]}"; do pack "$name"; done
+    for pid in "${pids[@]}"; do wait "$pid" || status=1; done
+    for name in "${names[@]}"; do pack "$name" || status=1; done
+    exit $status
     ;;
   start)
     minutes=${1:?minutes}

@@ -110,7 +110,7 @@ def plot_reward_terms(rows: Sequence[dict], out: str | Path, title: str = "") ->
         raise ValueError("no metrics rows to plot (is metrics.jsonl empty?)")
     steps = cumulative_env_steps(rows) / 1e6
     dt = 0.02  # s per control step: the env's metrics are per-step contributions
-    terms = sorted(k for k in rows[0] if k.startswith("env/reward/"))
+    terms = sorted({k for r in rows for k in r if k.startswith("env/reward/")})  # all stages'
     fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
     for key in terms:
         values = np.array([r.get(key, np.nan) for r in rows], float) / dt

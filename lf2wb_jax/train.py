@@ -234,13 +234,21 @@ def read_history(run_dir: str | Path) -> list[dict[str, float]]:
     return before + [{**r, STAGE_KEY: stage} for r in read_metrics(run_dir)]
 
 
-def _record_history(run_dir: Path, source: Path) -> None:
-    """Write `source`'s history (its metrics and their ancestors') into `run_dir`, atomically;
-    nothing when `source` is a checkpoint outside any run directory with metrics."""
-    runs = [d for d in (source, *source.parents[:3]) if (d / METRICS_FILE).is_file()]
-    if runs:
-        text = "".join(json.dumps(r) + "\n" for r in read_history(runs[0]))
-        _replace_file(run_dir / HISTORY_FILE, lambda tmp: tmp.write_text(text))
+def _record_history(run_dir: Path, directory: Path, step: int) -> None:
+    """Write into `run_dir`, atomically, the history of the run whose checkpoint `directory`
+    (its checkpoints/ or compact/) at `step` a warm start read: that run's history and its
+    metrics up to `step` (rows logged after the checkpoint are not part of what was loaded).
+    Nothing when the checkpoint is not inside a run directory with metrics."""
+    from lf2wb_jax.curves import STAGE_KEY
+
+    source = directory.parent
+    if directory.name not in (CHECKPOINT_DIR, COMPACT_DIR) or not (source / METRICS_FILE).is_file():
+        return
+    rows = read_history(source)
+    own = rows[-1][STAGE_KEY] if rows else 0  # the source's own rows are its last stage
+    rows = [r for r in rows if r[STAGE_KEY] < own or r.get("iteration", 0) <= step]
+    text = "".join(json.dumps(r) + "\n" for r in rows)
+    _replace_file(run_dir / HISTORY_FILE, lambda tmp: tmp.write_text(text))
 
 
 def check_finite(metrics: dict[str, float], iteration: int) -> None:
@@ -414,10 +422,12 @@ def train(
     if not points:
         state = trainer.init(key)
         start = 0
+        if main:  # a fresh run has no history unless warm-started (below)
+            (run_dir / HISTORY_FILE).unlink(missing_ok=True)
         if cfg.run.init_from is not None:
-            state = warm_start(state, cfg.run.init_from)
+            state, source_dir, source_step = _warm_start(state, Path(cfg.run.init_from))
             if main:
-                _record_history(run_dir, Path(cfg.run.init_from))
+                _record_history(run_dir, source_dir, source_step)
                 print(f"initialised parameters and normaliser from {cfg.run.init_from}")
     else:
         state, start = _restore_newest(trainer, cfg, key, run_dir, points, damaged)
@@ -726,7 +736,12 @@ def warm_start(state: ppo.TrainState, source: str | Path) -> ppo.TrainState:
     The source's config may differ (env, curriculum, PPO schedule) as long as the networks have
     the same parameter shapes; optimiser, learning rate, envs and iteration stay `state`'s.
     """
-    _, tree, _, _ = _read_policy(Path(source), None)
+    return _warm_start(state, Path(source))[0]
+
+
+def _warm_start(state: ppo.TrainState, source: Path) -> tuple[ppo.TrainState, Path, int]:
+    """`warm_start`, plus the checkpoint directory and step it read."""
+    _, tree, directory, step = _read_policy(source, None)
     params = _match_tree(state.params, tree["params"], "params", str(source))
     norm = tree["normaliser"]
     normaliser = NormaliserState(
@@ -734,7 +749,7 @@ def warm_start(state: ppo.TrainState, source: str | Path) -> ppo.TrainState:
         mean=_match_tree(state.normaliser.mean, norm["mean"], "normaliser.mean", str(source)),
         var=_match_tree(state.normaliser.var, norm["var"], "normaliser.var", str(source)),
     )
-    return state._replace(params=params, normaliser=normaliser)
+    return state._replace(params=params, normaliser=normaliser), directory, step
 
 
 def _progress(cfg: TrainConfig, start: int, total: int) -> Any:
@@ -814,6 +829,8 @@ class LoadedPolicy:
 def _find_checkpoint_dir(path: Path) -> tuple[Path, int | None]:
     """(checkpoint directory, step or None) from a run dir, its checkpoints/ or compact/, or one
     step dir. A run dir gives whichever of checkpoints/ and compact/ is newer (full on a tie)."""
+    if path.name.isdigit() and (path / "_CHECKPOINT_METADATA").is_file():
+        return path.parent, int(path.name)  # a step dir (a compact one holds a compact/ item)
     if (path / CHECKPOINT_DIR).is_dir() or (path / COMPACT_DIR).is_dir():
         point = _resume_point(path)
         if point is not None:

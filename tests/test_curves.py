@@ -40,6 +40,7 @@ def test_overlay_and_command_line(tmp_path, capsys):
     assert (tmp_path / "ab.png").is_file()
     with pytest.raises(SystemExit):  # an overlay needs its own --out
         curves.main([str(tmp_path / "a"), str(tmp_path / "b")])
+    assert "pass --out" in capsys.readouterr().err
     with pytest.raises(SystemExit) as err:
         curves.main([str(tmp_path / "missing")])
     assert err.value.code == 2 and "no metrics.jsonl" in capsys.readouterr().err
@@ -70,3 +71,6 @@ def test_schedule_comparison_means_the_rows_before_each_point(tmp_path):
     assert "at 0.40 training min" in out  # the shorter run's minutes
     # b at its end: mean reward of rows with minutes in (0.2, 0.4] = rows 2, 3 -> 0.25.
     assert "| `b` | at its end (0.40 min) | +0.2500 |" in out
+    # At b's 400 env steps, over the steps each run collects in 0.2 min (200): rows 2, 3 of a.
+    assert "| `a` | at 0.0 M env steps | +0.2500 |" in out
+    assert "| `a` | at 0.40 training min | +0.2500 |" in out

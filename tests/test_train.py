@@ -15,7 +15,7 @@ import pytest
 
 from lf2wb_jax import checkpoint as ckpt
 from lf2wb_jax import config as C
-from lf2wb_jax.train import CHECKPOINT_DIR, TrainingDiverged, read_metrics, train
+from lf2wb_jax.train import CHECKPOINT_DIR, COMPACT_DIR, TrainingDiverged, read_metrics, train
 from tests.fixtures_train import fake_train_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -275,12 +275,17 @@ def test_compact_checkpoint_resumes_in_a_fresh_process(fake_trainer, tmp_path):
 
 
 def test_init_from_warm_starts_a_run_with_another_env_config(fake_trainer, tmp_path):
+    import shutil
+
     from lf2wb_jax import ppo
     from lf2wb_jax.curves import STAGE_KEY, cumulative_env_steps, stage_starts
     from lf2wb_jax.train import build_trainer, load_policy, read_history, warm_start
     from tests.fixtures_train import make_fake
 
-    source = train(fake_train_config(tmp_path / "a", **{"run.iterations": 2}), trainer=fake_trainer)
+    source = train(
+        fake_train_config(tmp_path / "a", **{"run.iterations": 2, "run.checkpoint_every": 1}),
+        trainer=fake_trainer,
+    )
     trained = load_policy(source)
     staged = fake_train_config(
         tmp_path / "b",
@@ -308,6 +313,17 @@ def test_init_from_warm_starts_a_run_with_another_env_config(fake_trainer, tmp_p
     per_iter = staged.env_steps_per_iteration
     np.testing.assert_array_equal(steps, [per_iter, 2 * per_iter, 3 * per_iter, 4 * per_iter])
     assert stage_starts(history3) == [2, 3]
+    # From the source's step-1 checkpoint: its history holds the rows up to that step only.
+    early = fake_train_config(
+        tmp_path / "d", **{"run.iterations": 1, "run.init_from": str(source / "compact" / "1")}
+    )
+    history_d = read_history(train(early, trainer=fake_trainer))
+    assert [(r["iteration"], r[STAGE_KEY]) for r in history_d] == [(1, 0), (1, 1)]
+    # A fresh start in that directory without --init-from drops the stale history.
+    shutil.rmtree(tmp_path / "d" / CHECKPOINT_DIR)
+    shutil.rmtree(tmp_path / "d" / COMPACT_DIR)
+    plain = fake_train_config(tmp_path / "d", **{"run.iterations": 1})
+    assert [r[STAGE_KEY] for r in read_history(train(plain, trainer=fake_trainer))] == [0]
     steps_per_update = staged.ppo.num_epochs * staged.ppo.num_minibatches
     assert _adam_counts(_compact(run_dir, 1)) == [steps_per_update] * 2  # a fresh optimiser
     # Networks of another shape are refused, naming the parameter.
