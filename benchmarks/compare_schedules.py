@@ -26,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
 
-from lf2wb_jax.curves import training_minutes  # noqa: E402
+from lf2wb_jax.curves import signal, training_minutes  # noqa: E402
 from lf2wb_jax.train import read_metrics  # noqa: E402
 
 SIGNALS: tuple[tuple[str, str, str], ...] = (
@@ -39,19 +39,15 @@ SIGNALS: tuple[tuple[str, str, str], ...] = (
 
 
 def window_mean(rows: list[dict], x: np.ndarray, at: float, width: float, key: str) -> float:
-    """Mean of `key` over the rows with x in (at - width, at] (the last row at or before `at`
-    when none falls inside, the first row when every row is after `at`); NaN if no row has it."""
+    """Mean of `key` (`curves.signal`) over the rows with x in (at - width, at], x ascending
+    (the last row at or before `at` when none falls inside, the first row when every row is
+    after `at`); NaN if no such row has a value."""
     inside = (x <= at + 1e-9) & (x > at - width)
     if not inside.any():
-        inside = x == x[x <= at + 1e-9].max() if (x <= at + 1e-9).any() else x == x.min()
-    values = [rows[i].get(key, np.nan) for i in np.flatnonzero(inside)]
-    if key == "episode/length":  # windows where no episode ended carry no length
-        values = [
-            v for v, i in zip(values, np.flatnonzero(inside), strict=True)
-            if rows[i].get("episode/count", 0.0) > 0
-        ]  # fmt: skip
-    values = [v for v in values if np.isfinite(v)]
-    return float(np.mean(values)) if values else float("nan")
+        inside = np.arange(len(x)) == max(np.searchsorted(x, at + 1e-9, side="right") - 1, 0)
+    values = signal(rows, key)[inside]
+    values = values[np.isfinite(values)]
+    return float(values.mean()) if values.size else float("nan")
 
 
 def schedule(run_dir: Path) -> dict[str, float]:
@@ -92,24 +88,21 @@ def table(run_dirs: list[Path], smooth_min: float) -> str:
             f"| {s['grad_per_M']:.0f} | {len(rows)} | {steps[d][-1] / 1e6:.1f} "
             f"| {minutes[d][-1]:.2f} | {rate:,.0f} | {it_s:.2f} |"
         )
-    points = (
-        (f"at {same_min:.2f} training min", minutes, same_min, smooth_min),
-        (f"at {same_steps / 1e6:.1f} M env steps", steps, same_steps, None),
+    shared = (
+        (f"at {same_min:.2f} training min", minutes, same_min),
+        (f"at {same_steps / 1e6:.1f} M env steps", steps, same_steps),
     )
     out = ["\n".join(lines), ""]
     sig_head = "| run | point | " + " | ".join(name for _, name, _ in SIGNALS) + " |"
     sig = [sig_head, "|" + "---|" * (2 + len(SIGNALS))]
     for d, rows in runs.items():
-        rate_per_min = steps[d][-1] / max(minutes[d][-1], 1e-9)
-        for label, xs, at, width in points:
-            w = width if width is not None else smooth_min * rate_per_min
+        end = minutes[d][-1]
+        steps_per_min = steps[d][-1] / max(end, 1e-9)
+        for label, xs, at in (*shared, (f"at its end ({end:.2f} min)", minutes, end)):
+            # A window of `smooth_min` minutes; on the env-step axis, the steps it collects in them.
+            w = smooth_min * (1.0 if xs is minutes else steps_per_min)
             cells = [fmt.format(window_mean(rows, xs[d], at, w, k)) for k, _, fmt in SIGNALS]
             sig.append(f"| `{d.name}` | {label} | " + " | ".join(cells) + " |")
-        end = minutes[d][-1]
-        cells = [
-            fmt.format(window_mean(rows, minutes[d], end, smooth_min, k)) for k, _, fmt in SIGNALS
-        ]
-        sig.append(f"| `{d.name}` | at its end ({end:.2f} min) | " + " | ".join(cells) + " |")
     out.append(f"Signals: means over the last {smooth_min:g} training minutes before each point.")
     out.append("")
     out.append("\n".join(sig))

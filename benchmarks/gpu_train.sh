@@ -36,7 +36,7 @@ pack() {  # pack NAME: the run's config, metrics (and earlier stages'), newest c
   local name=$1 dir=$RUNS/$1
   if [ ! -d "$dir/compact" ]; then
     echo "$name left no compact checkpoint; its log is $OUT/$name.log" >&2
-    cp "$dir/train.log" "$OUT/$name.log" 2>/dev/null || cp "$RUNS/$name.log" "$OUT/" 2>/dev/null
+    cp "$dir/train.log" "$OUT/$name.log" 2>/dev/null  # train() always moves its log there
     return 1
   fi
   python3 -m lf2wb_jax.curves "$dir" --out "$dir/curves.png" || true

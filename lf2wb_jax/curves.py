@@ -49,6 +49,16 @@ def stage_starts(rows: Sequence[dict]) -> list[int]:
     return [i for i in range(1, len(rows)) if rows[i].get(STAGE_KEY) != rows[i - 1].get(STAGE_KEY)]
 
 
+def signal(rows: Sequence[dict], key: str) -> np.ndarray:
+    """Metric `key` per row [R], NaN where a row lacks it; the finished-episode length also NaN
+    in rows of windows where no episode ended (they carry no length)."""
+    values = np.array([r.get(key, np.nan) for r in rows], float)
+    if key == "episode/length":
+        keep = np.array([r.get("episode/count", 0.0) > 0 for r in rows])
+        values = np.where(keep, values, np.nan)
+    return values
+
+
 def plot_curves(
     rows: Sequence[dict] | Mapping[str, Sequence[dict]], out: str | Path, title: str = ""
 ) -> Path:
@@ -67,11 +77,7 @@ def plot_curves(
         color = f"C{i}"
         steps = cumulative_env_steps(run) / 1e6
         for ax, (key, name) in zip(axes.flat, PANELS, strict=False):
-            values = np.array([r.get(key, np.nan) for r in run], float)
-            if key == "episode/length":  # rows of windows where no episode ended carry no length
-                keep = np.array([r.get("episode/count", 0.0) > 0 for r in run])
-                values = np.where(keep, values, np.nan)
-            ax.plot(steps, values, lw=1.2, color=color, label=label or None)
+            ax.plot(steps, signal(run, key), lw=1.2, color=color, label=label or None)
             for j in stage_starts(run):  # where a warm-started stage begins
                 ax.axvline(steps[j - 1], color=color, ls=":", lw=0.8)
             ax.set_title(name, fontsize=10)
