@@ -12,7 +12,7 @@
 #   bash benchmarks/gpu_train.sh continue MIN [ARGS] resume runs/deltanet (this machine, if warm) or
 #                                                    pretrained/deltanet (the committed compact one);
 #                                                    ARGS repeat the run's non-preset PPO fields
-#                                                    (e.g. --ppo.num-envs 1024 --ppo.num-minibatches 16)
+#                                                    (e.g. --ppo.num-envs 2048 --ppo.num-minibatches 32)
 #   bash benchmarks/gpu_train.sh eval [ARGS]         evaluate runs/deltanet (ARGS go to evaluate)
 #
 # Locally: cat OUT/NAME.tgz.* | tar xz -C DIR   (then copy DIR into pretrained/deltanet).

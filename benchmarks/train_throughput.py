@@ -4,7 +4,7 @@
     python benchmarks/train_throughput.py --size full --minutes 6 \\
         --out docs/train_throughput.md --plot docs/training_curves.png                 # one GPU
 
-`full` is the paper preset (4096 envs, K = 320, DeltaNet). Reported: compile time, median time
+`full` is the paper preset (1024 envs, K = 320, DeltaNet; `--num-envs` for others). Reported: compile time, median time
 per iteration (rollout window + optimisation), env steps per second including learning, peak
 device memory, and the curves of reward, episode length, estimator loss and terrain level.
 """

@@ -125,7 +125,7 @@ class TrainConfig:
 
 
 def paper_config() -> TrainConfig:
-    """The paper preset: 4096 envs, K = 320, 20 s forward-then-backward episodes."""
+    """The paper preset: 1024 envs, K = 320, 20 s forward-then-backward episodes."""
     return TrainConfig()
 
 

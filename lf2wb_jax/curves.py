@@ -118,9 +118,16 @@ def plot_reward_terms(rows: Sequence[dict], out: str | Path, title: str = "") ->
     dt = 0.02  # s per control step: the env's metrics are per-step contributions
     terms = sorted({k for r in rows for k in r if k.startswith("env/reward/")})  # all stages'
     fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
-    for key in terms:
+    colours = plt.get_cmap("tab20").colors  # 14 terms: the default cycle's 10 would repeat
+    for i, key in enumerate(terms):
         values = np.array([r.get(key, np.nan) for r in rows], float) / dt
-        ax.plot(steps, values, lw=1.2, label=key.removeprefix("env/reward/"))
+        ax.plot(
+            steps,
+            values,
+            lw=1.2,
+            color=colours[i % len(colours)],
+            label=key.removeprefix("env/reward/"),
+        )
     ax.axhline(0.0, color="k", lw=0.6)
     ax.set_xlabel("env steps (millions)")
     ax.set_ylabel("scaled term per second (mean over envs and steps)")

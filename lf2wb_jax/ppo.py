@@ -50,14 +50,17 @@ _LOG_2PI = float(jnp.log(2.0 * jnp.pi))
 class PPOConfig:
     """PPO + estimator-loss hyperparameters (legged_gym / PIE-style defaults; K = 320 as in the paper)."""
 
-    num_envs: int = 4096
+    # 1024 envs, not 4096: measured side by side on one GPU from the same warm start, 1024 envs
+    # (4x as many policy updates per env step and per minute) learnt faster both per GPU minute
+    # and per env step (docs/training.md, docs/tables/schedules.md).
+    num_envs: int = 1024
     window_length: int = 320  # K, control steps per rollout window (6.4 s at 50 Hz)
-    # 4 epochs x 64 minibatches of 64 whole windows: 256 gradient steps per 1.31 M env steps,
+    # 4 epochs x 16 minibatches of 64 whole windows: 64 gradient steps per 0.33 M env steps,
     # 195 per million (rsl_rl's legged_gym setting takes about 200; 5 x 4 took 15, too few to
     # learn from the data). Each epoch still reads every window once, so the learner's cost
     # hardly grows with the minibatch count (docs/training.md has the measurement).
     num_epochs: int = 4
-    num_minibatches: int = 64
+    num_minibatches: int = 16
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_eps: float = 0.2

@@ -47,7 +47,7 @@ print(f"size={SIZE}  device={nb.device_label()}  outputs in {OUT}")
 #
 # `tiny` is the trainer's CPU preset (8 environments, 16-step windows, 1.5 s → 1.5 s episodes,
 # tiny networks) for two iterations: it exercises every stage, it does not learn to walk. `full`
-# is the paper preset (4096 environments, $K=320$, 10 s → 10 s episodes) cut to a short run,
+# is the paper preset (1024 environments, $K=320$, 10 s → 10 s episodes) cut to a short run,
 # long enough for the curves to move on one GPU; the paper trains for 1500 iterations.
 # Any field can be overridden by its dotted name, as on the command line.
 
