@@ -195,6 +195,13 @@ def test_real_tiny_trainer_runs_and_loads(tiny_trainer, tmp_path):
     rows = read_metrics(run_dir)
     assert all(np.isfinite(v) for r in rows for v in r.values())
     assert rows[-1]["loss/estimator"] < rows[0]["loss/estimator"]
+    # Each update's first minibatch replays the rollout at its own parameters (exact on a CPU);
+    # the later ones have moved, so the mean KL is above it.
+    for r in rows:
+        assert (
+            abs(r["ppo/kl_first_minibatch"]) < 1e-6 and r["ppo/clip_fraction_first_minibatch"] == 0
+        )
+        assert r["ppo/kl"] > 1e-6
     policy = load_policy(run_dir)
     assert policy.step == 3 and policy.config == cfg
     state = tiny_trainer.init(jax.random.PRNGKey(1))
