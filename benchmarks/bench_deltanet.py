@@ -31,6 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks._report import emit  # noqa: E402
 from benchmarks.profile_kernels import top_kernels  # noqa: E402
 from lf2wb_jax.jax_setup import enable_compilation_cache, set_matmul_precision  # noqa: E402
 from networks import _chunk  # noqa: E402
@@ -334,10 +335,7 @@ def main() -> None:
             rows.append("| " + " | ".join(row) + " |")
     footer = [""] + ([f"Note: {fla_note}."] if fla_note else [])
     table = "\n".join(header + rows + footer) + "\n" + "".join(profiles)
-    print(table)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(table)
+    emit(table, args.out)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ warm-up call. Prints a Markdown table naming the device and writes it to --out.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -24,12 +25,15 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-import envs
-from envs import constants as C
-from envs.lite3 import Lite3Env
-from envs.terrain import lane_start
-from envs.wrappers import wrap_for_training
-from lf2wb_jax.jax_setup import enable_compilation_cache
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
+
+import envs  # noqa: E402
+from benchmarks._report import emit  # noqa: E402
+from envs import constants as C  # noqa: E402
+from envs.lite3 import Lite3Env  # noqa: E402
+from envs.terrain import lane_start  # noqa: E402
+from envs.wrappers import wrap_for_training  # noqa: E402
+from lf2wb_jax.jax_setup import enable_compilation_cache  # noqa: E402
 
 if TYPE_CHECKING:
     from brax.envs.base import State
@@ -150,9 +154,7 @@ def main() -> None:
             f"| {mode} | {b} | {bare:,.0f} | {fmt(full, ',.0f')} | {fmt(ratio, '.2f')} | {cb:.1f} | {fmt(cf, '.1f')} |"
         )
     table = "\n".join(lines)
-    print(table)
-    if args.out is not None:
-        args.out.write_text(table + "\n")
+    emit(table, args.out)
 
 
 if __name__ == "__main__":

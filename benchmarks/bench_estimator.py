@@ -84,6 +84,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from benchmarks._report import emit  # noqa: E402
 from networks.actor_critic import ActorCritic, ActorCriticConfig  # noqa: E402
 from networks.actor_critic import tiny_config as tiny_ac  # noqa: E402
 from networks.estimator import (  # noqa: E402
@@ -389,10 +390,7 @@ def main(args: argparse.Namespace) -> None:
     if args.table_only:
         parts = parts[1:]
     text = "\n\n".join(parts) + "\n"
-    print(text)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
+    emit(text, args.out)
 
 
 if __name__ == "__main__":

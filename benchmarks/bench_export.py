@@ -32,6 +32,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from benchmarks._report import emit  # noqa: E402
 from lf2wb_jax import config as config_lib  # noqa: E402
 from lf2wb_jax import export, train  # noqa: E402
 from lf2wb_jax.jax_setup import enable_compilation_cache  # noqa: E402
@@ -211,9 +212,7 @@ def main() -> None:
         "warmup": args.warmup,
     }
     table = markdown(rows, header)
-    print(table)
-    if args.out is not None:
-        args.out.write_text(table)
+    emit(table, args.out)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
+from benchmarks._report import emit  # noqa: E402
 from envs import depth as dp  # noqa: E402
 from envs import elevation as el  # noqa: E402
 from envs import terrain as tr  # noqa: E402
@@ -205,10 +206,7 @@ def main(argv: list[str] | None = None) -> str:
         "",
     ]
     table = "\n".join(lines)
-    print(table)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(table)
+    emit(table, args.out)
     return table
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
 
+from benchmarks._report import emit  # noqa: E402
 from lf2wb_jax.curves import signal, training_minutes  # noqa: E402
 from lf2wb_jax.train import read_metrics  # noqa: E402
 
@@ -121,10 +122,7 @@ def main(argv: list[str] | None = None) -> None:
             if not (d / name).is_file():
                 p.error(f"{d} has no {name} (is it a run directory?)")
     text = table(args.run_dirs, args.smooth)
-    print(text)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+    emit(text, args.out)
 
 
 if __name__ == "__main__":

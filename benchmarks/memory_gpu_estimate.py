@@ -25,6 +25,8 @@ import tempfile
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from benchmarks._report import emit  # noqa: E402
+
 sys.path.insert(0, os.path.dirname(__file__))
 
 import jax  # noqa: E402
@@ -272,10 +274,7 @@ def main() -> None:
     if args.trainer:
         rows.append(trainer_row())
     text = table(rows) + "\n"
-    print(text)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
+    emit(text, args.out)
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from benchmarks._report import write_report  # noqa: E402
 from benchmarks.bench_env import bench_bare, bench_full  # noqa: E402
 from envs import registry  # noqa: E402
 from envs.elevation import sample_elevation_map  # noqa: E402
@@ -678,8 +679,7 @@ def main() -> None:
                 _trace(timer, args.trace / f"{mode}_{n}")
             text = report(sections, cfgs, args, failures) + kernels
             if args.out is not None:  # rewritten after each section: a cut-off run keeps its part
-                args.out.parent.mkdir(parents=True, exist_ok=True)
-                args.out.write_text(text)
+                write_report(text, args.out)
             print(f"  [{time.perf_counter() - t_start:.0f} s so far]", flush=True)
     print(text)
     print(f"wall time {time.perf_counter() - t_start:.0f} s")

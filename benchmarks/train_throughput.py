@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 import jax  # noqa: E402
 
+from benchmarks._report import emit  # noqa: E402
 from lf2wb_jax.config import make_config  # noqa: E402
 from lf2wb_jax.jax_setup import enable_compilation_cache  # noqa: E402
 from lf2wb_jax.train import build_trainer, read_metrics, train  # noqa: E402
@@ -128,10 +129,7 @@ def main() -> None:
         f"| run directory | `{run_dir}` |",
     ]
     text = "\n".join(table) + "\n"
-    print(text)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+    emit(text, args.out)
     if args.plot is not None:
         _plot(rows, args.plot, f"{preset} preset, {cfg.backbone}, {device.device_kind}")
 

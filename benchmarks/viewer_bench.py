@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks._report import emit  # noqa: E402
 
 
 def _timed(fn):
@@ -130,9 +131,7 @@ def main() -> None:
         *[f"| {a} | {b} | {c} |" for a, b, c in rows],
     ]
     table = "\n".join(lines)
-    print(table)
-    if args.out is not None:
-        args.out.write_text(table + "\n")
+    emit(table, args.out)
 
 
 if __name__ == "__main__":
