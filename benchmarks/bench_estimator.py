@@ -41,7 +41,7 @@ SIZES = {
     "full": {
         "steps": (1, 100, 1000, 3000),
         "reps": 500,
-        # A quarter of the paper's 4096 envs: XLA's buffer assignment for the fwd+bwd of all
+        # The paper preset's 1024 envs (4096 until session 5): XLA's buffer assignment for all
         # 4096 envs x 320 steps is 76 GB (DeltaNet) to 311 GB (Transformer-XL W = 640) on a CPU
         # compile, beyond one 80 GB card (the trainer replays 64-env minibatches).
         "envs": 1024,

@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from benchmarks._report import emit  # noqa: E402
 from lf2wb_jax.curves import signal, training_minutes  # noqa: E402
-from lf2wb_jax.train import read_metrics  # noqa: E402
+from lf2wb_jax.train import DEVICES_PREFIX, read_metrics  # noqa: E402
 
 SIGNALS: tuple[tuple[str, str, str], ...] = (
     ("rollout/reward_per_step", "reward/step", "{:+.4f}"),
@@ -65,6 +65,14 @@ def schedule(run_dir: Path) -> dict[str, float]:
     }
 
 
+def device(run_dir: Path) -> str:
+    """The device line `train.py` logged in RUN/train.log ("not in the log" without one)."""
+    log = run_dir / "train.log"
+    lines = log.read_text().splitlines() if log.is_file() else []
+    found = [ln.removeprefix(DEVICES_PREFIX) for ln in lines if ln.startswith(DEVICES_PREFIX)]
+    return found[-1] if found else "not in the log"
+
+
 def table(run_dirs: list[Path], smooth_min: float) -> str:
     """The markdown comparison of `run_dirs` (see the module docstring)."""
     runs = {d: read_metrics(d) for d in run_dirs}
@@ -77,9 +85,9 @@ def table(run_dirs: list[Path], smooth_min: float) -> str:
     same_steps = min(s[-1] for s in steps.values())
     head = (
         "| run | envs x K | epochs x minibatches | grad steps / M | iterations | env steps (M) "
-        "| training min | env steps/s (shared GPU) | s / iteration (shared GPU) |"
+        "| training min | env steps/s (shared GPU) | s / iteration (shared GPU) | device |"
     )
-    lines = [head, "|" + "---|" * 9]
+    lines = [head, "|" + "---|" * 10]
     for d, rows in runs.items():
         s = schedule(d)
         rate = np.median([r["time/env_steps_per_s"] for r in rows])
@@ -87,7 +95,7 @@ def table(run_dirs: list[Path], smooth_min: float) -> str:
         lines.append(
             f"| `{d.name}` | {s['envs']} x {s['K']} | {s['epochs']} x {s['minibatches']} "
             f"| {s['grad_per_M']:.0f} | {len(rows)} | {steps[d][-1] / 1e6:.1f} "
-            f"| {minutes[d][-1]:.2f} | {rate:,.0f} | {it_s:.2f} |"
+            f"| {minutes[d][-1]:.2f} | {rate:,.0f} | {it_s:.2f} | {device(d)} |"
         )
     shared = (
         (f"at {same_min:.2f} training min", minutes, same_min),

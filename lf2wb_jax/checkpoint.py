@@ -2,8 +2,9 @@
 
 Two kinds, written side by side by the trainer:
 - full (`state` + `policy` + `config`): the whole TrainState, every env's MJX state included
-  (about 376 MiB at the paper preset); `--resume` from it continues bit-exactly.
-- compact (`compact` + `config`, about 16 MiB at the paper preset): parameters, optimiser,
+  (376 MiB measured at 4096 envs; nearly all of it is env state, which scales with the env
+  count); `--resume` from it continues bit-exactly.
+- compact (`compact` + `config`, 15 MiB at the paper preset): parameters, optimiser,
   normaliser, learning rate, RNG, per-env sampling keys and curriculum lanes, iteration. The env
   state is re-initialised on the saved lanes when it is resumed, so it continues the run (not
   bit-exactly) on a fresh machine, where the full one is too large to bring along.

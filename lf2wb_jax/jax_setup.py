@@ -23,6 +23,12 @@ def enable_compilation_cache(cache_dir: str | os.PathLike | None = None) -> Path
     return path
 
 
+def device_description() -> str:
+    """The local devices in one line, e.g. "1 x NVIDIA H200 (gpu)" (logs name what ran)."""
+    devices = jax.local_devices()
+    return f"{len(devices)} x {devices[0].device_kind} ({jax.default_backend()})"
+
+
 def set_matmul_precision(precision: str = "highest") -> None:
     """Set float32 matmul precision ("highest" keeps GPU TF32 off, so CPU and GPU results compare)."""
     jax.config.update("jax_default_matmul_precision", precision)

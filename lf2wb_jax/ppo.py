@@ -749,7 +749,7 @@ def optimise_window(
     # The first minibatch is replayed at the rollout's own parameters, so its KL and clip
     # fraction measure how far the replay (chunkwise `sequence`, other batch shapes, TF32 on a
     # GPU) is from the rollout (`step`): 0 on a CPU. A floor here, not the update, is what would
-    # hold the adaptive learning rate down (session 5's 4096-env arm sat at lr_min, KL 0.01-0.08).
+    # hold the adaptive learning rate down (session 5's 4096-env arm sat at lr_min, KL 0.011-0.082).
     metrics["ppo/kl_first_minibatch"] = aux["ppo/kl"][0]
     metrics["ppo/clip_fraction_first_minibatch"] = aux["ppo/clip_fraction"][0]
     # Fresh statistics only after the update: rollout and replay both used the same ones.

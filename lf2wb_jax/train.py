@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from lf2wb_jax import checkpoint as ckpt
 from lf2wb_jax import ppo
 from lf2wb_jax.config import TrainConfig, from_dict, parse_args, save_config, to_dict
+from lf2wb_jax.jax_setup import device_description
 from lf2wb_jax.normalizer import NormaliserState, normalise
 from lf2wb_jax.sharding import initialize_distributed, is_main_process, make_mesh
 
@@ -40,6 +41,7 @@ CHECKPOINT_DIR = "checkpoints"
 COMPACT_DIR = "compact"
 METRICS_FILE = "metrics.jsonl"
 HISTORY_FILE = "history.jsonl"  # the metrics of the runs a warm-started run descends from
+DEVICES_PREFIX = "devices: "  # the log line naming the machine (benchmarks read it back)
 CONFIG_FILE = "config.json"
 
 
@@ -414,6 +416,8 @@ def train(
         # Written aside and renamed: a kill or a full disk never leaves a torn config.json.
         _replace_file(run_dir / CONFIG_FILE, lambda tmp: save_config(cfg, tmp, preset))
         print(f"run directory: {run_dir}", flush=True)
+        # The log names the machine, so a figure read from it later says what gave it.
+        print(f"{DEVICES_PREFIX}{device_description()}", flush=True)
     trainer = trainer if trainer is not None else build_trainer(cfg)
     if ckpt.config_differences(to_dict(trainer.cfg), to_dict(cfg)):
         raise ValueError("train(): `trainer` was built from a different config")
@@ -570,7 +574,7 @@ class _Checkpoints:
 
 
 _COMPILE_HINT = (
-    "first run: about 1 min for the paper preset on an H100 (56 s measured), under a minute for "
+    "first run: about 1.5 min for the paper preset on an H100 or H200 (56-86 s measured), under a minute for "
     "the tiny preset on a CPU; seconds when JAX's compilation cache already holds it"
 )
 

@@ -55,9 +55,10 @@ print(f"size={SIZE}  device={nb.device_label()}  outputs in {OUT}")
 # Transformer-XL only (the contrast the question is about), one small operator shape and two
 # chunk sizes (each measured program is one more compilation, which is what costs on a CPU). CPU
 # timings say little about a GPU; the *shape* of the curves (flat vs growing) is the point.
-# 1024 and not the paper's 4096 environments, as in `bench_estimator --size full`: the fwd+bwd
-# of all 4096 x 320 steps at once needs 76-311 GB (beyond one 80 GB card; the trainer replays
-# 64-env minibatches), and a quarter of it keeps every backbone on the card.
+# 1024 environments (the paper preset's; it had 4096 until session 5), as in
+# `bench_estimator --size full`: the fwd+bwd of all 4096 x 320 steps at once needs 76-311 GB
+# (beyond one 80 GB card; the trainer replays 64-env minibatches), and a quarter of it keeps
+# every backbone on the card.
 
 # %%
 if SIZE == "full":

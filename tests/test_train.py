@@ -270,6 +270,7 @@ def test_compact_checkpoint_resumes_in_a_fresh_process(fake_trainer, tmp_path):
     shutil.rmtree(tmp_path / "c" / CHECKPOINT_DIR)  # the full TrainState stays behind
     out = _run_python(_RESUME_COMPACT, tmp_path / "c")
     assert "compact checkpoint" in out.stdout and "not bit-exact" in out.stdout
+    assert "\ndevices: 1 x cpu (cpu)\n" in out.stdout  # the log names the machine
     rows = read_metrics(tmp_path / "c")
     assert [r["iteration"] for r in rows] == [1, 2, 3, 4]
     at4 = _compact(tmp_path / "c", 4)
