@@ -1,10 +1,11 @@
-"""Which PPO schedule learns fastest per GPU minute: a table of runs trained side by side.
+"""Which PPO schedule (or other config) learns fastest per GPU minute: runs trained side by side.
 
     bash benchmarks/gpu_train.sh compare 7.6 --init-from pretrained/deltanet   # on the GPU
     python benchmarks/compare_schedules.py RUN_A RUN_B --out docs/tables/schedules.md
 
-For each run: its schedule (envs x K, epochs x minibatches, gradient steps per M env steps), its
-throughput, and the learning signals (reward per step, finished-episode length, terrain level,
+For each run: its schedule (envs x K, epochs x minibatches, gradient steps per M env steps), the
+device its log names, any other config field in which the runs differ (e.g. the collision mode
+of `ARMS="feet=--env.control.collision=feet shanks=..."`), its throughput, and the learning signals (reward per step, finished-episode length, terrain level,
 backward progress, estimator map MSE) at three points: at the same training minutes for every
 run (the shortest run's), at the same env steps (the fewest any run reached) and at its end.
 Each value is the mean of the rows in the last `--smooth` training minutes before that point
@@ -27,6 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
 
 from benchmarks._report import emit  # noqa: E402
+from lf2wb_jax.checkpoint import flatten_config  # noqa: E402
 from lf2wb_jax.curves import signal, training_minutes  # noqa: E402
 from lf2wb_jax.train import DEVICES_PREFIX, read_metrics  # noqa: E402
 
@@ -65,6 +67,27 @@ def schedule(run_dir: Path) -> dict[str, float]:
     }
 
 
+# Shown in their own columns, or what a run is, not how it learns.
+_SHOWN = {"ppo.num_envs", "ppo.window_length", "ppo.num_epochs", "ppo.num_minibatches"}
+
+
+def differing_fields(run_dirs: list[Path]) -> dict[Path, str]:
+    """Per run, the config fields (outside run.* and the schedule columns) whose values differ
+    between the runs, as "field=value" ("-" where none do): what else the arms compare."""
+    flat = {
+        d: flatten_config(json.loads((d / "config.json").read_text())["config"]) for d in run_dirs
+    }
+    keys = sorted({k for f in flat.values() for k in f})
+    differ = [
+        k
+        for k in keys
+        if not k.startswith("run.")
+        and k not in _SHOWN
+        and len({json.dumps(f.get(k)) for f in flat.values()}) > 1
+    ]
+    return {d: ", ".join(f"{k}={flat[d].get(k)}" for k in differ) or "-" for d in run_dirs}
+
+
 def device(run_dir: Path) -> str:
     """The device line `train.py` logged in RUN/train.log ("not in the log" without one)."""
     log = run_dir / "train.log"
@@ -85,9 +108,11 @@ def table(run_dirs: list[Path], smooth_min: float) -> str:
     same_steps = min(s[-1] for s in steps.values())
     head = (
         "| run | envs x K | epochs x minibatches | grad steps / M | iterations | env steps (M) "
-        "| training min | env steps/s (shared GPU) | s / iteration (shared GPU) | device |"
+        "| training min | env steps/s (shared GPU) | s / iteration (shared GPU) | device "
+        "| other config differences |"
     )
-    lines = [head, "|" + "---|" * 10]
+    lines = [head, "|" + "---|" * 11]
+    others = differing_fields(list(runs))
     for d, rows in runs.items():
         s = schedule(d)
         rate = np.median([r["time/env_steps_per_s"] for r in rows])
@@ -95,7 +120,7 @@ def table(run_dirs: list[Path], smooth_min: float) -> str:
         lines.append(
             f"| `{d.name}` | {s['envs']} x {s['K']} | {s['epochs']} x {s['minibatches']} "
             f"| {s['grad_per_M']:.0f} | {len(rows)} | {steps[d][-1] / 1e6:.1f} "
-            f"| {minutes[d][-1]:.2f} | {rate:,.0f} | {it_s:.2f} | {device(d)} |"
+            f"| {minutes[d][-1]:.2f} | {rate:,.0f} | {it_s:.2f} | {device(d)} | {others[d]} |"
         )
     shared = (
         (f"at {same_min:.2f} training min", minutes, same_min),

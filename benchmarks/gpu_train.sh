@@ -6,8 +6,10 @@
 # split into 15 MiB parts because files come back at 16 MiB at most; a run that left no
 # checkpoint leaves its log (NAME.log) instead, and the script exits non-zero.
 #
-#   bash benchmarks/gpu_train.sh compare MIN [ARGS]  schedules side by side on one GPU, each arm
-#                                                    ENVS:MINIBATCHES (ARMS="4096:64 1024:16")
+#   bash benchmarks/gpu_train.sh compare MIN [ARGS]  runs side by side on one GPU, each arm
+#                                                    ENVS:MINIBATCHES (ARMS="4096:64 1024:16") or
+#                                                    NAME=FLAG,FLAG (ARMS="feet=--env.control.collision=feet
+#                                                    shanks=--env.control.collision=feet_shanks")
 #   bash benchmarks/gpu_train.sh start MIN [ARGS]    a fresh paper-preset run (runs/deltanet)
 #   bash benchmarks/gpu_train.sh continue MIN [ARGS] resume runs/deltanet (this machine, if warm) or
 #                                                    pretrained/deltanet (the committed compact one);
@@ -62,23 +64,37 @@ case $mode in
     minutes=${1:?minutes}
     shift
     # Arms as ENVS:MINIBATCHES (same minibatch size, 64 envs x 320 steps, and the same gradient
-    # steps per M env steps); ARGS go to every arm (e.g. --init-from pretrained/deltanet).
+    # steps per M env steps; run name eENVSmMINIBATCHES) or NAME=FLAG,FLAG (any config fields,
+    # e.g. the collision mode); ARGS go to every arm (e.g. --init-from pretrained/deltanet).
     # The processes time-share the GPU (no fairness guarantee; the arm that compiles first runs
     # alone meanwhile): each run's iteration times in its metrics are measured under contention.
     read -r -a arms <<<"${ARMS:-4096:64 1024:16}"
     ((${#arms[@]} >= 1)) || { echo "ARMS is empty" >&2; exit 2; }
+    names=() flags=()
     for arm in "${arms[@]}"; do
-      [[ $arm =~ ^[0-9]+:[0-9]+$ ]] || { echo "ARMS: '$arm' is not ENVS:MINIBATCHES" >&2; exit 2; }
+      if [[ $arm =~ ^([0-9]+):([0-9]+)$ ]]; then
+        names+=("e${BASH_REMATCH[1]}m${BASH_REMATCH[2]}")
+        flags+=("--ppo.num-envs=${BASH_REMATCH[1]},--ppo.num-minibatches=${BASH_REMATCH[2]}")
+      elif [[ $arm =~ ^([A-Za-z0-9_]+)=(--[^,]+(,--[^,]+)*)$ ]]; then
+        names+=("${BASH_REMATCH[1]}")
+        flags+=("${BASH_REMATCH[2]}")
+      else
+        echo "ARMS: '$arm' is neither ENVS:MINIBATCHES nor NAME=--FLAG[,--FLAG]" >&2
+        exit 2
+      fi
     done
+    if [ "$(printf '%s\n' "${names[@]}" | sort | uniq -d)" ]; then
+      echo "ARMS: two arms have the same name: ${names[*]}" >&2
+      exit 2
+    fi
     fraction=$(python3 -c "print(round(0.9 / ${#arms[@]}, 2))")
     export XLA_PYTHON_CLIENT_MEM_FRACTION=$fraction
-    names=() pids=() status=0
-    for arm in "${arms[@]}"; do
-      name=e${arm%%:*}m${arm##*:}
-      names+=("$name")
+    pids=() status=0
+    for i in "${!names[@]}"; do
+      name=${names[$i]}
+      IFS=, read -r -a arm_flags <<<"${flags[$i]}"
       rm -rf "${RUNS:?}/$name"  # a fresh arm on a warm machine too
-      train "$name" "$minutes" --ppo.num-envs "${arm%%:*}" --ppo.num-minibatches "${arm##*:}" \
-        "$@" >/dev/null &
+      train "$name" "$minutes" "${arm_flags[@]}" "$@" >/dev/null &
       pids+=($!)
     done
     for pid in "${pids[@]}"; do wait "$pid" || status=1; done
