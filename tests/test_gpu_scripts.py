@@ -1,0 +1,53 @@
+"""The GPU-machine scripts (benchmarks/*.sh) are never run by CI at full size; a syntax error or a
+bad argument check there would cost a scarce device call. These checks run in seconds."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPTS = sorted((REPO / "benchmarks").glob("*.sh"))
+
+
+def test_there_are_scripts_to_check():
+    assert {p.name for p in SCRIPTS} >= {"gpu_train.sh", "memory_gpu.sh", "gpu_session.sh"}
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)
+def test_script_parses(script):
+    out = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+
+
+def _compare(tmp_path: Path, arms: str) -> subprocess.CompletedProcess:
+    env = dict(
+        os.environ, ARMS=arms, PRESET="tiny", OUT=str(tmp_path / "out"), RUNS=str(tmp_path / "r")
+    )
+    return subprocess.run(
+        ["bash", "benchmarks/gpu_train.sh", "compare", "0.1"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+@pytest.mark.parametrize(
+    ("arms", "message"),
+    [
+        (" ", "ARMS is empty"),  # unset or empty ARMS means the default arms
+        ("4096:64 feet=env.control.collision=feet", "'feet=env.control.collision=feet' is neither"),
+        ("4096x64", "'4096x64' is neither"),
+        ("8:2 8:2", "two arms have the same name: e8m2 e8m2"),
+        ("a=--seed=1 a=--seed=2", "two arms have the same name"),
+    ],
+)
+def test_compare_rejects_bad_arms_before_training(tmp_path, arms, message):
+    out = _compare(tmp_path, arms)
+    assert out.returncode == 2 and message in out.stderr, out.stderr
+    assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())  # nothing ran
