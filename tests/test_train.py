@@ -10,13 +10,15 @@ import textwrap
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from lf2wb_jax import checkpoint as ckpt
 from lf2wb_jax import config as C
+from lf2wb_jax import ppo
 from lf2wb_jax.train import CHECKPOINT_DIR, COMPACT_DIR, TrainingDiverged, read_metrics, train
-from tests.fixtures_train import fake_train_config
+from tests.fixtures_train import fake_train_config, fast_call
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -204,11 +206,31 @@ def test_real_tiny_trainer_runs_and_loads(tiny_trainer, tmp_path):
         assert r["ppo/kl"] > 1e-6
     policy = load_policy(run_dir)
     assert policy.step == 3 and policy.config == cfg
-    state = tiny_trainer.init(jax.random.PRNGKey(1))
-    obs = jax.tree.map(lambda x: x[:2], state.env_state.obs)
-    est_state = policy.estimator.initial_state(2)
-    est_state, action, out = jax.jit(policy.act)(est_state, obs, np.ones(2, bool))
-    assert action.shape == (2, cfg.policy.num_actions) and np.all(np.isfinite(action))
+    # The checkpoint against the run it came from: the policy that evaluation, export and the
+    # viewer load acts as the trainer's rollout did. One window from the saved TrainState; the
+    # loaded policy's deterministic action at each step must be the rollout's action mean.
+    state, _ = ckpt.restore(run_dir / CHECKPOINT_DIR, tiny_trainer.init(jax.random.PRNGKey(1)))
+    env, nets = tiny_trainer.env, tiny_trainer.nets
+
+    def replay(s):
+        _, window, _ = ppo.collect_window(cfg.ppo, env, nets, s)
+        obs = window.obs
+        envs = jnp.arange(cfg.ppo.num_envs)[None, :]
+        frames = obs["depth"][obs["depth_frame_index"], envs]  # [K, B, H, W]: each step's frame
+        # ... or a blank one after an auto-reset, until the camera's next refresh.
+        depth = jnp.where(obs["depth_frame_blank"][..., None, None], 0.0, frames)
+
+        def act(est, t):
+            o = {"proprio": obs["proprio"][t], "depth": depth[t], "depth_age": obs["depth_age"][t]}
+            est, mean, _ = policy.act(est, o, window.reset[t])
+            return est, mean
+
+        _, means = jax.lax.scan(act, window.est_start, jnp.arange(cfg.ppo.window_length))
+        return means, window.action_mean
+
+    means, rollout_means = fast_call(replay, state)
+    assert means.shape == (cfg.ppo.window_length, cfg.ppo.num_envs, cfg.policy.num_actions)
+    np.testing.assert_allclose(means, rollout_means, rtol=1e-5, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------
