@@ -67,12 +67,20 @@ def schedule(run_dir: Path) -> dict[str, float]:
     }
 
 
-# Shown in their own columns, or what a run is, not how it learns.
+# Shown in their own columns, or bookkeeping that does not change what a run learns (run.seed
+# and run.init_from do, so they are listed when they differ).
 _SHOWN = {"ppo.num_envs", "ppo.window_length", "ppo.num_epochs", "ppo.num_minibatches"}
+_BOOKKEEPING = {
+    f"run.{name}"
+    for name in (
+        "run_dir", "resume", "progress", "tensorboard", "log_every", "checkpoint_every",
+        "keep_checkpoints", "time_budget_min", "iterations",
+    )
+}  # fmt: skip
 
 
 def differing_fields(run_dirs: list[Path]) -> dict[Path, str]:
-    """Per run, the config fields (outside run.* and the schedule columns) whose values differ
+    """Per run, the config fields (but bookkeeping and the schedule columns) whose values differ
     between the runs, as "field=value" ("-" where none do): what else the arms compare."""
     flat = {
         d: flatten_config(json.loads((d / "config.json").read_text())["config"]) for d in run_dirs
@@ -81,11 +89,12 @@ def differing_fields(run_dirs: list[Path]) -> dict[Path, str]:
     differ = [
         k
         for k in keys
-        if not k.startswith("run.")
+        if k not in _BOOKKEEPING
         and k not in _SHOWN
         and len({json.dumps(f.get(k)) for f in flat.values()}) > 1
     ]
-    return {d: ", ".join(f"{k}={flat[d].get(k)}" for k in differ) or "-" for d in run_dirs}
+    cell = {d: ", ".join(f"{k}={flat[d].get(k)}" for k in differ) or "-" for d in run_dirs}
+    return {d: text.replace("|", "\\|") for d, text in cell.items()}  # a Markdown cell
 
 
 def device(run_dir: Path) -> str:

@@ -63,7 +63,8 @@ def test_schedule_comparison_means_the_rows_before_each_point(tmp_path):
         run.mkdir()
         ppo = {"num_envs": envs, "window_length": 320, "num_epochs": 4, "num_minibatches": mb}
         env = {"control": {"collision": "feet" if name == "a" else "feet_shanks"}, "seed": 1}
-        config = {"ppo": ppo, "env": env, "run": {"run_dir": name}}
+        run_cfg = {"run_dir": name, "seed": int(name == "b"), "time_budget_min": envs / 1e3}
+        config = {"ppo": ppo, "env": env, "run": run_cfg}
         (run / "config.json").write_text(json.dumps({"config": config}))
         text = "".join(json.dumps({**r, "time/env_steps_per_s": 1.0}) + "\n" for r in _rows(n))
         (run / "metrics.jsonl").write_text(text)
@@ -71,9 +72,10 @@ def test_schedule_comparison_means_the_rows_before_each_point(tmp_path):
     (tmp_path / "a" / "train.log").write_text("run directory: a\ndevices: 1 x Fake GPU (gpu)\n")
     out = table([tmp_path / "a", tmp_path / "b"], smooth_min=0.2)
     assert "| 1 x Fake GPU (gpu) |" in out.splitlines()[2] and "| not in the log |" in out
-    # Other differing fields name themselves (run.* and the schedule's own columns do not).
-    assert out.splitlines()[2].endswith("| env.control.collision=feet |")
-    assert out.splitlines()[3].endswith("| env.control.collision=feet_shanks |")
+    # Other differing fields name themselves (the seed too); bookkeeping such as the run dir or
+    # the time budget, and the schedule's own columns, do not.
+    assert out.splitlines()[2].endswith("| env.control.collision=feet, run.seed=0 |")
+    assert out.splitlines()[3].endswith("| env.control.collision=feet_shanks, run.seed=1 |")
     assert "| `a` | 4096 x 320 | 4 x 64 | 195 | 10 |" in out
     assert "| `b` | 1024 x 320 | 4 x 16 | 195 | 4 |" in out
     assert "at 0.40 training min" in out  # the shorter run's minutes

@@ -24,8 +24,18 @@ def test_script_parses(script):
 
 
 def _compare(tmp_path: Path, arms: str) -> subprocess.CompletedProcess:
+    """`gpu_train.sh compare` with a `python3` on PATH that only records that it was called."""
+    stub = tmp_path / "bin"
+    stub.mkdir(exist_ok=True)
+    (stub / "python3").write_text(f'#!/bin/sh\necho "$@" >> {tmp_path / "python3_calls"}\n')
+    (stub / "python3").chmod(0o755)
     env = dict(
-        os.environ, ARMS=arms, PRESET="tiny", OUT=str(tmp_path / "out"), RUNS=str(tmp_path / "r")
+        os.environ,
+        ARMS=arms,
+        PRESET="tiny",
+        OUT=str(tmp_path / "out"),
+        RUNS=str(tmp_path / "r"),
+        PATH=f"{stub}{os.pathsep}{os.environ['PATH']}",
     )
     return subprocess.run(
         ["bash", "benchmarks/gpu_train.sh", "compare", "0.1"],
@@ -44,10 +54,13 @@ def _compare(tmp_path: Path, arms: str) -> subprocess.CompletedProcess:
         ("4096:64 feet=env.control.collision=feet", "'feet=env.control.collision=feet' is neither"),
         ("4096x64", "'4096x64' is neither"),
         ("8:2 8:2", "two arms have the same name: e8m2 e8m2"),
-        ("a=--seed=1 a=--seed=2", "two arms have the same name"),
+        ("a=--seed=1\na=--seed=2", "two arms have the same name"),  # arms on separate lines
+        ("deltanet=--seed=1", "'deltanet' is reserved"),
     ],
 )
-def test_compare_rejects_bad_arms_before_training(tmp_path, arms, message):
+def test_compare_rejects_bad_arms_before_installing_or_training(tmp_path, arms, message):
     out = _compare(tmp_path, arms)
     assert out.returncode == 2 and message in out.stderr, out.stderr
-    assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())  # nothing ran
+    # No python3 ran: neither the wheel check nor any training started.
+    assert not (tmp_path / "python3_calls").exists()
+    assert not any((tmp_path / "r").iterdir())

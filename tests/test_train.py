@@ -211,6 +211,13 @@ def test_real_tiny_trainer_runs_and_loads(tiny_trainer, tmp_path):
     # loaded policy's deterministic action at each step must be the rollout's action mean.
     state, _ = ckpt.restore(run_dir / CHECKPOINT_DIR, tiny_trainer.init(jax.random.PRNGKey(1)))
     env, nets = tiny_trainer.env, tiny_trainer.nets
+    # Envs 0-3 time out at window steps 1-4, so the window holds auto-resets and blank frames.
+    info = state.env_state.info
+    ends = jnp.arange(cfg.ppo.num_envs)
+    step = jnp.where(ends < 4, cfg.env.episode_steps - 1 - ends, info["step"]).astype(
+        info["step"].dtype
+    )
+    state = state._replace(env_state=state.env_state.replace(info=dict(info, step=step)))
 
     def replay(s):
         _, window, _ = ppo.collect_window(cfg.ppo, env, nets, s)
@@ -226,11 +233,21 @@ def test_real_tiny_trainer_runs_and_loads(tiny_trainer, tmp_path):
             return est, mean
 
         _, means = jax.lax.scan(act, window.est_start, jnp.arange(cfg.ppo.window_length))
-        return means, window.action_mean
+        return means, window.action_mean, window.reset, obs["depth_frame_blank"]
 
-    means, rollout_means = fast_call(replay, state)
+    means, rollout_means, reset, blank = fast_call(replay, state)
     assert means.shape == (cfg.ppo.window_length, cfg.ppo.num_envs, cfg.policy.num_actions)
+    assert np.asarray(reset)[1:].any() and np.asarray(blank).any()  # resets inside the window
     np.testing.assert_allclose(means, rollout_means, rtol=1e-5, atol=1e-5)
+    # The compact checkpoint (what pretrained/ ships) holds the same policy.
+    compact = load_policy(run_dir / COMPACT_DIR)
+    assert compact.step == 3
+    for a, b in zip(jax.tree.leaves(compact.params), jax.tree.leaves(policy.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(
+        jax.tree.leaves(compact.normaliser), jax.tree.leaves(policy.normaliser), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
 
 
 # ----------------------------------------------------------------------------------------------
