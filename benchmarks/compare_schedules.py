@@ -5,8 +5,9 @@
 
 For each run: its schedule (envs x K, epochs x minibatches, gradient steps per M env steps), the
 device its log names, any other config field in which the runs differ (e.g. the collision mode
-of `ARMS="feet=--env.control.collision=feet shanks=..."`), its throughput, and the learning signals (reward per step, finished-episode length, terrain level,
-backward progress, estimator map MSE) at three points: at the same training minutes for every
+of `ARMS="feet=--env.control.collision=feet shanks=..."`), its throughput, and the learning
+signals (reward per step, finished-episode length, terrain level, backward progress, estimator
+map MSE) at three points: at the same training minutes for every
 run (the shortest run's), at the same env steps (the fewest any run reached) and at its end.
 Each value is the mean of the rows in the last `--smooth` training minutes before that point
 (at the equal-env-steps point: the env steps the run collects in that many minutes), since one
@@ -28,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
 
 from benchmarks._report import emit  # noqa: E402
-from lf2wb_jax.checkpoint import flatten_config  # noqa: E402
+from lf2wb_jax.checkpoint import RESUMABLE_FIELDS, flatten_config  # noqa: E402
 from lf2wb_jax.curves import signal, training_minutes  # noqa: E402
 from lf2wb_jax.train import DEVICES_PREFIX, read_metrics  # noqa: E402
 
@@ -53,9 +54,14 @@ def window_mean(rows: list[dict], x: np.ndarray, at: float, width: float, key: s
     return float(values.mean()) if values.size else float("nan")
 
 
-def schedule(run_dir: Path) -> dict[str, float]:
-    """The PPO schedule of a run's config.json: envs, K, epochs, minibatches, grad steps per M."""
-    ppo = json.loads((run_dir / "config.json").read_text())["config"]["ppo"]
+def read_config(run_dir: Path) -> dict:
+    """The resolved config of a run directory's config.json (a nested dict)."""
+    return json.loads((run_dir / "config.json").read_text())["config"]
+
+
+def schedule(config: dict) -> dict[str, float]:
+    """The PPO schedule of a config: envs, K, epochs, minibatches, grad steps per M env steps."""
+    ppo = config["ppo"]
     envs, k = ppo["num_envs"], ppo["window_length"]
     grads = ppo["num_epochs"] * ppo["num_minibatches"]
     return {
@@ -67,24 +73,16 @@ def schedule(run_dir: Path) -> dict[str, float]:
     }
 
 
-# Shown in their own columns, or bookkeeping that does not change what a run learns (run.seed
-# and run.init_from do, so they are listed when they differ).
+# Shown in their own columns, or bookkeeping: the fields a resume may change, but the warm
+# start's source, which changes what a run learns (as run.seed does; both are listed).
 _SHOWN = {"ppo.num_envs", "ppo.window_length", "ppo.num_epochs", "ppo.num_minibatches"}
-_BOOKKEEPING = {
-    f"run.{name}"
-    for name in (
-        "run_dir", "resume", "progress", "tensorboard", "log_every", "checkpoint_every",
-        "keep_checkpoints", "time_budget_min", "iterations",
-    )
-}  # fmt: skip
+_BOOKKEEPING = set(RESUMABLE_FIELDS) - {"run.init_from"}
 
 
-def differing_fields(run_dirs: list[Path]) -> dict[Path, str]:
+def differing_fields(configs: dict[Path, dict]) -> dict[Path, str]:
     """Per run, the config fields (but bookkeeping and the schedule columns) whose values differ
     between the runs, as "field=value" ("-" where none do): what else the arms compare."""
-    flat = {
-        d: flatten_config(json.loads((d / "config.json").read_text())["config"]) for d in run_dirs
-    }
+    flat = {d: flatten_config(c) for d, c in configs.items()}
     keys = sorted({k for f in flat.values() for k in f})
     differ = [
         k
@@ -93,7 +91,7 @@ def differing_fields(run_dirs: list[Path]) -> dict[Path, str]:
         and k not in _SHOWN
         and len({json.dumps(f.get(k)) for f in flat.values()}) > 1
     ]
-    cell = {d: ", ".join(f"{k}={flat[d].get(k)}" for k in differ) or "-" for d in run_dirs}
+    cell = {d: ", ".join(f"{k}={f.get(k)}" for k in differ) or "-" for d, f in flat.items()}
     return {d: text.replace("|", "\\|") for d, text in cell.items()}  # a Markdown cell
 
 
@@ -121,9 +119,10 @@ def table(run_dirs: list[Path], smooth_min: float) -> str:
         "| other config differences |"
     )
     lines = [head, "|" + "---|" * 11]
-    others = differing_fields(list(runs))
+    configs = {d: read_config(d) for d in runs}
+    others = differing_fields(configs)
     for d, rows in runs.items():
-        s = schedule(d)
+        s = schedule(configs[d])
         rate = np.median([r["time/env_steps_per_s"] for r in rows])
         it_s = np.median([r["time/iteration_s"] for r in rows])
         lines.append(

@@ -242,11 +242,8 @@ def test_real_tiny_trainer_runs_and_loads(tiny_trainer, tmp_path):
     # The compact checkpoint (what pretrained/ ships) holds the same policy.
     compact = load_policy(run_dir / COMPACT_DIR)
     assert compact.step == 3
-    for a, b in zip(jax.tree.leaves(compact.params), jax.tree.leaves(policy.params), strict=True):
-        np.testing.assert_array_equal(a, b)
-    for a, b in zip(
-        jax.tree.leaves(compact.normaliser), jax.tree.leaves(policy.normaliser), strict=True
-    ):
+    saved = jax.tree.leaves((compact.params, compact.normaliser))
+    for a, b in zip(saved, jax.tree.leaves((policy.params, policy.normaliser)), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
