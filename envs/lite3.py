@@ -138,6 +138,10 @@ class EpisodeConfig:
     init_height: float = 0.01  # m above the nominal standing height at reset
     joint_noise: float = 0.05  # rad, initial joint positions ~ default + U(-noise, noise)
     blank_depth_age: float = 0.5  # s, age reported before an auto-reset episode's first frame
+    # A thigh on the ground ends the episode only if set: legged_gym ends on base contact alone
+    # and penalises thighs (rewards.collision counts them). Ending on thighs cut most early
+    # episodes short when a robot sat back onto a hind thigh with its base still 0.3 m high.
+    thigh_contact_terminates: bool = False
 
     def __post_init__(self) -> None:
         for name in ("max_roll", "max_pitch", "fall_depth", "fall_window"):
@@ -203,6 +207,46 @@ def sample_speeds(k_forward: jax.Array, k_backward: jax.Array, c: CommandConfig)
         lo = jnp.minimum(lo, hi)
     v_b = jax.random.uniform(k_backward, (), minval=lo, maxval=hi)
     return jnp.stack([v_f, v_b]).astype(jnp.float32)
+
+
+def touchdowns(
+    contact: jax.Array, last_contact: jax.Array, air_time: jax.Array, dt: float
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(first_contact bool [4], swing s [4], next air_time s [4]) for one control step of dt s.
+
+    legged_gym's filter: a foot counts as down when in contact now or at the last step, so a
+    one-step contact flicker neither ends a swing nor counts as a new one; a touchdown is the
+    first filtered-down step after time in the air, and `swing` (air time + dt) is what the
+    air-time reward scores there.
+    """
+    down = contact | last_contact
+    swing = air_time + dt
+    return (air_time > 0.0) & down, swing, swing * ~down
+
+
+def episode_end(
+    torso_hit: jax.Array,
+    thigh_hit: jax.Array,
+    tilted: jax.Array,
+    fallen: jax.Array,
+    finite: jax.Array,
+    timeout: jax.Array,
+    thigh_terminates: bool,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(terminated, truncated, cause) [] from one step's checks (bool [], thigh_hit [4]).
+
+    Body contact is the torso, or a thigh when `thigh_terminates`; a termination outranks the
+    time-out it coincides with (truncated only for a pure time-out, which PPO bootstraps); cause
+    is the first of non-finite, body contact, orientation, fall, time-out (CAUSE_*).
+    """
+    body = torso_hit | (thigh_terminates & jnp.any(thigh_hit))
+    terminated = body | tilted | fallen | ~finite
+    cause = jnp.select(
+        [~finite, body, tilted, fallen, timeout],
+        [CAUSE_NONFINITE, CAUSE_BODY_CONTACT, CAUSE_ORIENTATION, CAUSE_FALL, CAUSE_TIMEOUT],
+        CAUSE_NONE,
+    ).astype(jnp.int32)
+    return terminated, timeout & ~terminated, cause
 
 
 def _box_lattice(
@@ -445,8 +489,9 @@ class Lite3Env(Env):
         gravity = rot.T @ jnp.array([0.0, 0.0, -1.0])
 
         foot_contact, stumble = self._foot_contacts(data)
-        first_contact = foot_contact & ~info["last_contact"]
-        air = info["feet_air_time"] + self.dt
+        first_contact, air, air_next = touchdowns(
+            foot_contact, info["last_contact"], info["feet_air_time"], self.dt
+        )
         torso_hit, thigh_hit, shank_hit = self._body_contacts(data)
         body_collisions = torso_hit.astype(jnp.float32) + thigh_hit.sum() + shank_hit.sum()
 
@@ -455,17 +500,17 @@ class Lite3Env(Env):
         tilted = (jnp.abs(rpy[0]) > cfg.episode.max_roll) | (
             jnp.abs(rpy[1]) > cfg.episode.max_pitch
         )
-        body = torso_hit | jnp.any(thigh_hit)
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
-        terminated = body | tilted | fallen | ~finite
-        timeout = step >= cfg.episode_steps
-        cause = jnp.select(
-            [~finite, body, tilted, fallen, timeout],
-            [CAUSE_NONFINITE, CAUSE_BODY_CONTACT, CAUSE_ORIENTATION, CAUSE_FALL, CAUSE_TIMEOUT],
-            CAUSE_NONE,
-        ).astype(jnp.int32)
-        done = terminated | timeout
-        truncated = timeout & ~terminated
+        terminated, truncated, cause = episode_end(
+            torso_hit,
+            thigh_hit,
+            tilted,
+            fallen,
+            finite,
+            step >= cfg.episode_steps,
+            cfg.episode.thigh_contact_terminates,
+        )
+        done = terminated | truncated
 
         feet = data.site_xpos[self._foot_sites]
         base_height = base[2] - jnp.mean(feet[:, 2]) + C.FOOT_RADIUS
@@ -525,7 +570,7 @@ class Lite3Env(Env):
             last_action=action,
             last_targets=targets,
             last_dq=dq,
-            feet_air_time=air * ~foot_contact,
+            feet_air_time=air_next,
             last_contact=foot_contact,
             foot_contact=foot_contact,
             x_switch=x_switch,

@@ -61,7 +61,8 @@ class TerrainConfig:
     lane_width: float = 2.0  # m along y
     num_levels: int = 10
     terrain_types: tuple[str, ...] = TERRAIN_TYPES
-    # Difficulty of each level; None = (i + 1) / num_levels, so the top level is delta = 1.
+    # Difficulty of each level; None = i / (num_levels - 1): level 0 is flat (delta = 0, where a
+    # robot that cannot walk yet learns to), the top level is delta = 1 (one level: delta = 1).
     level_deltas: tuple[float, ...] | None = None
     start_pad: float = 3.0  # m of flat ground at the lane's -x end
     start_margin: float = 1.0  # m between the start pose and the first obstacle
@@ -147,7 +148,9 @@ class TerrainConfig:
         """Difficulty delta in [0, 1] of each level."""
         if self.level_deltas is not None:
             return tuple(float(d) for d in self.level_deltas)
-        return tuple((i + 1) / self.num_levels for i in range(self.num_levels))
+        if self.num_levels == 1:
+            return (1.0,)
+        return tuple(i / (self.num_levels - 1) for i in range(self.num_levels))
 
     @property
     def start_x(self) -> float:
@@ -175,11 +178,15 @@ def check_lane_fits(cfg: TerrainConfig, forward_s: float, speed: float | None = 
 
 
 def tiny_config() -> TerrainConfig:
-    """A small grid for CPU tests: 2 levels x all types, 8 m lanes, 1 m wide (161 x 361 vertices)."""
+    """A small grid for CPU tests: 2 levels x all types, 8 m lanes, 1 m wide (161 x 361 vertices).
+
+    Both levels have obstacles (delta 0.5 and 1), so every test sees steps and pits on any lane.
+    """
     return TerrainConfig(
         lane_length=8.0,
         lane_width=1.0,
         num_levels=2,
+        level_deltas=(0.5, 1.0),
         start_pad=2.0,
         start_margin=0.8,
         protocol_forward_s=5.0,

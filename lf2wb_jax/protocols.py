@@ -190,7 +190,8 @@ def protocol_env_config(
     The one place that builds a protocol's env, for evaluation and for the viewer's recordings:
     a protocol's forward phase is often longer than training's, and its lane must hold it at the
     top forward speed (`envs.terrain.check_lane_fits`). Only `lane_length` grows; the walked part
-    of a lane is generated exactly as in training.
+    of a lane is generated exactly as in training. A thigh on the ground ends a trial (a failure)
+    whatever the run trained with: success means no torso or thigh contact.
     """
     terrain = env_cfg.terrain
     speed = max(env_cfg.command.forward_speed[1], terrain.max_forward_speed)
@@ -208,7 +209,8 @@ def protocol_env_config(
     command = dataclasses.replace(
         env_cfg.command, t_forward=protocol.forward_s, t_backward=protocol.backward_s
     )
-    return dataclasses.replace(env_cfg, terrain=terrain, command=command)
+    episode = dataclasses.replace(env_cfg.episode, thigh_contact_terminates=True)
+    return dataclasses.replace(env_cfg, terrain=terrain, command=command, episode=episode)
 
 
 def parse_deltas(deltas: str | Sequence[float] | None) -> tuple[float, ...]:

@@ -1,0 +1,119 @@
+"""The env's per-step rules as pure functions: touchdowns (air time), episode end, level deltas."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import lite3
+from envs import terrain as tr
+from lf2wb_jax import protocols as P
+
+DT = 0.02
+
+
+def _legged_gym_air_time(contacts: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """legged_gym's `_reward_feet_air_time` bookkeeping, transcribed loop by loop: [T, 4] bools ->
+    (first_contact [T, 4], air time scored at each first contact [T, 4])."""
+    last = np.zeros(4, bool)
+    air = np.zeros(4)
+    firsts, swings = [], []
+    for contact in contacts:
+        contact_filt = np.logical_or(contact, last)
+        last = contact
+        first = (air > 0.0) * contact_filt
+        air = air + dt
+        firsts.append(first.astype(bool))
+        swings.append(air * first)
+        air = air * ~contact_filt
+    return np.array(firsts), np.array(swings)
+
+
+def _touchdowns(contacts: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The env's `touchdowns` run over [T, 4] contacts from the reset state (air 0, last = now)."""
+    last = jnp.zeros(4, bool)
+    air = jnp.zeros(4)
+    firsts, swings = [], []
+    for contact in contacts:
+        first, swing, air = lite3.touchdowns(jnp.asarray(contact), last, air, dt)
+        last = jnp.asarray(contact)
+        firsts.append(np.asarray(first))
+        swings.append(np.asarray(swing) * np.asarray(first))
+    return np.array(firsts), np.array(swings)
+
+
+def test_touchdowns_match_legged_gym_on_random_contacts():
+    rng = np.random.default_rng(0)
+    contacts = rng.random((200, 4)) < 0.6  # flickers, one-step lifts and long swings
+    first, swing = _touchdowns(contacts, DT)
+    ref_first, ref_swing = _legged_gym_air_time(contacts, DT)
+    assert ref_first.sum() > 20  # the sequence exercises touchdowns
+    np.testing.assert_array_equal(first, ref_first)
+    np.testing.assert_allclose(swing, ref_swing, atol=1e-6)
+
+
+@pytest.mark.parametrize("lift", [1, 2, 3, 10])
+def test_a_swing_of_k_steps_scores_k_dt_and_a_one_step_lift_is_a_flicker(lift):
+    contacts = np.ones((30, 4), bool)
+    contacts[5 : 5 + lift, 0] = False  # foot 0 airborne for `lift` control steps
+    first, swing = _touchdowns(contacts, DT)
+    assert not first[:, 1:].any()  # feet that stayed down never "touch down"
+    if lift == 1:
+        assert not first.any()
+    else:
+        assert np.flatnonzero(first[:, 0]).tolist() == [5 + lift]
+        assert swing[5 + lift, 0] == pytest.approx(lift * DT)
+
+
+def test_episode_end_thigh_rule_causes_and_truncation():
+    f, t = jnp.asarray(False), jnp.asarray(True)
+    thigh = jnp.array([False, False, True, False])
+    none4 = jnp.zeros(4, bool)
+
+    def end(torso=f, thighs=none4, tilted=f, fallen=f, finite=t, timeout=f, thigh_terminates=False):
+        out = lite3.episode_end(torso, thighs, tilted, fallen, finite, timeout, thigh_terminates)
+        return tuple(int(x) for x in out)
+
+    C = lite3
+    assert end() == (0, 0, C.CAUSE_NONE)
+    assert end(thighs=thigh) == (0, 0, C.CAUSE_NONE)  # training: a thigh only costs reward
+    assert end(thighs=thigh, thigh_terminates=True) == (1, 0, C.CAUSE_BODY_CONTACT)
+    assert end(torso=t) == (1, 0, C.CAUSE_BODY_CONTACT)
+    assert end(timeout=t) == (0, 1, C.CAUSE_TIMEOUT)  # a pure time-out is a truncation
+    # A termination on the last step outranks the time-out, and the causes keep their order.
+    assert end(tilted=t, timeout=t) == (1, 0, C.CAUSE_ORIENTATION)
+    assert end(fallen=t, tilted=t) == (1, 0, C.CAUSE_ORIENTATION)
+    assert end(fallen=t) == (1, 0, C.CAUSE_FALL)
+    assert end(torso=t, finite=f) == (1, 0, C.CAUSE_NONFINITE)
+    for flags in itertools.product([False, True], repeat=5):  # never both; any check ends it
+        torso, tilted, fallen, finite, timeout = (jnp.asarray(x) for x in flags)
+        term, trunc, _ = end(torso, none4, tilted, fallen, finite, timeout)
+        assert not (term and trunc)
+        assert term == (flags[0] or flags[1] or flags[2] or not flags[3])
+
+
+def test_protocols_end_a_trial_on_thigh_contact_whatever_training_used():
+    env_cfg = lite3.EnvConfig()
+    assert env_cfg.episode.thigh_contact_terminates is False
+    proto = P.get_protocols("P1")[0]
+    cfg = P.protocol_env_config(env_cfg, proto, (0.2,), ("steps",), seed=7)
+    assert cfg.episode.thigh_contact_terminates is True
+    # Nothing else of the episode changes.
+    assert dataclasses.replace(cfg.episode, thigh_contact_terminates=False) == env_cfg.episode
+
+
+@pytest.mark.parametrize("num_levels", [1, 2, 10])
+def test_level_zero_is_flat_and_the_top_level_is_delta_one(num_levels):
+    cfg = dataclasses.replace(tr.TerrainConfig(), num_levels=num_levels)
+    deltas = cfg.deltas
+    assert len(deltas) == num_levels and deltas[-1] == 1.0
+    assert np.all(np.diff(deltas) > 0)
+    if num_levels > 1:
+        assert deltas[0] == 0.0
+        for kind in tr.TERRAIN_TYPES:  # every lane type is flat at level 0
+            heights = tr.lane_profile(cfg, deltas[0], kind, np.random.default_rng(0))
+            assert np.ptp(heights) == 0.0, kind
