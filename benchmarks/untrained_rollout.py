@@ -3,14 +3,15 @@
 Rolls `--envs` envs (terrain types cycled) from one curriculum level for `--steps` control steps
 with actions ~ N(0, std^2) (std 0 = the default pose held), for each `--std` and each `--set`
 variant of the paper env, and reports per variant: how long the episodes last (the first one
-per env, capped at --steps), why they end, the step reward, the share of alive steps whose
-unclipped total is below 0 (`only_positive_rewards` turns those into 0: no signal), and the
-largest penalty terms. The first question for a learner that does not learn: does moving earn
+per env, capped at --steps), why they end (and whether nose up), the mean forward velocity, the
+step reward, the share of alive steps whose unclipped total is below 0 (`only_positive_rewards`
+turns those into 0: no signal), and the largest penalty terms. The first question for a learner that does not learn: does moving earn
 more than standing, and does exploring cost more than the task pays?
 
     python benchmarks/untrained_rollout.py --size tiny --steps 40 --out /tmp/untrained.md  # check
-    python benchmarks/untrained_rollout.py --std 0,0.84 --set "" \\
-        --set episode.thigh_contact_terminates=true --out docs/tables/untrained_rollout.md
+    python benchmarks/untrained_rollout.py --std 0,0.5,0.84 --set "" \\
+        --set "episode.thigh_contact_terminates=true,terrain.level_deltas=[0.1,0.2,...,1.0]" \\
+        --set control.action_scale=0.125 --out docs/tables/untrained_rollout.md  # CPU, ~5 min
 
 A variant is one `--set` of comma-separated `field.path=value` env overrides ("" = the
 defaults; values parsed as JSON, else kept as strings). Physics only (`Lite3Env.physics_step`:
@@ -72,6 +73,10 @@ def make_rollout(env: Lite3Env, n: int, steps: int, level: int) -> Any:
         terms = {k: s.metrics[f"reward/{k}"] for k in rewards.TERMS}
         raw = sum(v for k, v in terms.items() if k != "termination")
         out = {"alive": alive, "done": s.done > 0.5, "cause": s.info["termination_cause"]}
+        # World x velocity along the lane, and the world z of the body's x axis (> 0: nose up);
+        # physics_step does not auto-reset, so an ended env keeps its last pose here.
+        w, x, y, z = (s.pipeline_state.qpos[:, 3 + i] for i in range(4))
+        out.update(vx=s.pipeline_state.qvel[:, 0], nose=2.0 * (x * z - w * y))
         out.update(reward=s.reward, raw=raw, **terms)
         return (s, alive & (s.done < 0.5), std), out
 
@@ -91,6 +96,7 @@ def summarise(o: dict, steps: int) -> dict[str, Any]:
     ended = done.any(0)
     first = np.where(ended, done.argmax(0) + 1, steps)
     causes = [CAUSES[int(o["cause"][f - 1, i])] for i, f in enumerate(first) if ended[i]]
+    nose_up = sum(int(o["nose"][f - 1, i] > 0) for i, f in enumerate(first) if ended[i])
     alive = o["alive"]
     penalties = {k: float(o[k][alive].mean()) for k in rewards.TERMS if k != "termination"}
     worst = sorted(penalties.items(), key=lambda kv: kv[1])[:3]
@@ -101,6 +107,8 @@ def summarise(o: dict, steps: int) -> dict[str, Any]:
         "reward": float(o["reward"][alive].mean()),
         "clipped": float((o["raw"][alive] < 0).mean()),
         "tracking": float(o["tracking_lin_vel"][alive].mean()),
+        "vx": float(o["vx"][alive].mean()),
+        "nose_up": f"{nose_up}/{int(ended.sum())}",
         "worst": ", ".join(f"{k} {v:+.4f}" for k, v in worst),
     }
 
@@ -144,14 +152,15 @@ def main(argv: list[str] | None = None) -> None:
         "alive steps whose total before the clip at 0 is negative. Command: "
         f"`python benchmarks/untrained_rollout.py {shlex.join(sys.argv[1:] if argv is None else argv)}`.",
         "",
-        "| env overrides | std | episode length (steps) | ended | causes | reward/step | "
-        "clipped | tracking_lin_vel | largest penalties |",
-        "|---|---:|---:|---:|---|---:|---:|---:|---|",
+        "| env overrides | std | episode length (steps) | ended | causes | nose up at the end | "
+        "v_x (m/s) | reward/step | clipped | tracking_lin_vel | largest penalties |",
+        "|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---|",
     ]
     for text, std, s in rows:
         lines.append(
             f"| {text} | {std:g} | {s['length']:.0f} | {s['ended']} | {s['causes']} | "
-            f"{s['reward']:+.4f} | {s['clipped']:.0%} | {s['tracking']:+.4f} | {s['worst']} |"
+            f"{s['nose_up']} | {s['vx']:+.2f} | {s['reward']:+.4f} | {s['clipped']:.0%} | "
+            f"{s['tracking']:+.4f} | {s['worst']} |"
         )
     emit("\n".join(lines), args.out)
 

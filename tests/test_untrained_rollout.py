@@ -38,6 +38,10 @@ def test_summary_counts_first_episodes_causes_and_clipped_alive_steps():
     o["raw"][0, :] = -0.01  # 3 of the 11 alive steps are negative before the clip
     o["reward"] = np.maximum(o["raw"], 0.0)
     o["dof_acc"][:] = -0.002
+    o["vx"] = np.full((steps, n), -0.2)
+    o["nose"] = np.zeros((steps, n))
+    o["nose"][1, 0] = 0.5  # env 0 ends nose up, env 1 nose down
+    o["nose"][3, 1] = -0.5
     s = summarise(o, steps)
     assert s["length"] == pytest.approx((2 + 4 + 5) / 3)
     assert s["ended"] == "2/3"
@@ -45,3 +49,4 @@ def test_summary_counts_first_episodes_causes_and_clipped_alive_steps():
     assert s["clipped"] == pytest.approx(3 / 11)
     assert s["reward"] == pytest.approx(8 * 0.01 / 11)
     assert s["worst"].startswith("dof_acc -0.0020")
+    assert s["nose_up"] == "1/2" and s["vx"] == pytest.approx(-0.2)
