@@ -139,8 +139,9 @@ class EpisodeConfig:
     joint_noise: float = 0.05  # rad, initial joint positions ~ default + U(-noise, noise)
     blank_depth_age: float = 0.5  # s, age reported before an auto-reset episode's first frame
     # A thigh on the ground ends the episode only if set: legged_gym ends on base contact alone
-    # and penalises thighs (rewards.collision counts them). Ending on thighs cut most early
-    # episodes short when a robot sat back onto a hind thigh with its base still 0.3 m high.
+    # and penalises thighs (rewards.collision counts them). Ending on thighs cut most noisy early
+    # episodes short as the robot sat back, before it tipped over (docs/training.md, session 6).
+    # Evaluation protocols set it (protocols.protocol_env_config): success means no thigh contact.
     thigh_contact_terminates: bool = False
 
     def __post_init__(self) -> None:
