@@ -91,7 +91,7 @@ def make_rollout(env: Lite3Env, n: int, steps: int, level: int) -> Any:
 
 
 def summarise(o: dict, steps: int) -> dict[str, Any]:
-    """Episode length, causes, reward and clip share from `rollout`'s arrays (alive steps only)."""
+    """Episode length, causes, reward and clip share from `make_rollout`'s arrays (alive steps)."""
     done = o["done"]
     ended = done.any(0)
     first = np.where(ended, done.argmax(0) + 1, steps)
@@ -140,10 +140,9 @@ def main(argv: list[str] | None = None) -> None:
             o = jax.tree.map(np.asarray, run(jax.random.PRNGKey(args.seed), jnp.float32(std)))
             s = summarise(o, args.steps)
             print(f"{text or 'defaults'} std {std}: {time.perf_counter() - t0:.0f} s", flush=True)
-            rows.append((text or "defaults", std, s))
-    delta = env.cfg.terrain.deltas[args.level]
+            rows.append((text or "defaults", env.cfg.terrain.deltas[args.level], std, s))
     lines = [
-        f"### An untrained policy in the env ({args.size}, level {args.level} = delta {delta:g}) "
+        f"### An untrained policy in the env ({args.size}, level {args.level}) "
         f"on {device_description()}",
         "",
         f"{args.envs} envs (terrain types cycled), {args.steps} control steps, actions ~ N(0, std^2) "
@@ -152,13 +151,14 @@ def main(argv: list[str] | None = None) -> None:
         "alive steps whose total before the clip at 0 is negative. Command: "
         f"`python benchmarks/untrained_rollout.py {shlex.join(sys.argv[1:] if argv is None else argv)}`.",
         "",
-        "| env overrides | std | episode length (steps) | ended | causes | nose up at the end | "
-        "v_x (m/s) | reward/step | clipped | tracking_lin_vel | largest penalties |",
-        "|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---|",
+        "| env overrides | level's delta | std | episode length (steps) | ended | causes | "
+        "nose up at the end | v_x (m/s) | reward/step | clipped | tracking_lin_vel | "
+        "largest penalties |",
+        "|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---|",
     ]
-    for text, std, s in rows:
+    for text, delta, std, s in rows:
         lines.append(
-            f"| {text} | {std:g} | {s['length']:.0f} | {s['ended']} | {s['causes']} | "
+            f"| {text} | {delta:g} | {std:g} | {s['length']:.0f} | {s['ended']} | {s['causes']} | "
             f"{s['nose_up']} | {s['vx']:+.2f} | {s['reward']:+.4f} | {s['clipped']:.0%} | "
             f"{s['tracking']:+.4f} | {s['worst']} |"
         )

@@ -34,7 +34,7 @@ def _legged_gym_air_time(contacts: np.ndarray, dt: float) -> tuple[np.ndarray, n
 
 
 def _touchdowns(contacts: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """The env's `touchdowns` run over [T, 4] contacts from the reset state (air 0, last = now)."""
+    """The env's `touchdowns` run over [T, 4] contacts, from no air time and no earlier contact."""
     last = jnp.zeros(4, bool)
     air = jnp.zeros(4)
     firsts, swings = [], []
