@@ -155,16 +155,24 @@ def test_scene_has_a_handle_per_body_and_geom_and_shows_every_frame(rec, server)
     scene.frame_slider.value = 7  # what a browser's slider does: the callback applies the frame
     assert scene.frame == 7
     scene.playing = True  # playback advances by speed * elapsed / dt frames
-    scene.speed.value = 4.0
+    scene.speed.value = 1.0  # 50 frames/s, under 2 per tick: only a 0.24 s stall moves a loop of 12
     import threading
 
+    # Record every frame playback shows: the frame at the end alone cannot tell "did not play"
+    # from "played a whole number of loops" (at 4x speed, 0.3 s was 60 frames = 5 loops of 12).
+    shown: list[int] = []
+    show = scene.show
+    scene.show = lambda t: (shown.append(t), show(t))[1]
     stop = threading.Event()
     runner = threading.Thread(target=scene.run, args=(stop,), daemon=True)
     runner.start()
     time.sleep(0.3)
     stop.set()
     runner.join(5)
-    assert scene.frame != 7
+    assert shown, "playback showed no frame"
+    # Each tick moves on by int(speed * elapsed / dt) >= 1 frames, modulo 12: a new frame each time.
+    assert all(t != prev for prev, t in zip([7, *shown[:-1]], shown, strict=True)), shown
+    assert scene.frame == shown[-1]
 
 
 def test_scene_without_prediction_draws_only_the_truth(server):
