@@ -74,9 +74,10 @@ def schedule(config: dict) -> dict[str, float]:
 
 
 # Shown in their own columns, or bookkeeping: the fields a resume may change, but the warm
-# start's source, which changes what a run learns (as run.seed does; both are listed).
+# start's source and whether it took the optimiser, which change what a run learns (as
+# run.seed does; they are listed).
 _SHOWN = {"ppo.num_envs", "ppo.window_length", "ppo.num_epochs", "ppo.num_minibatches"}
-_BOOKKEEPING = set(RESUMABLE_FIELDS) - {"run.init_from"}
+_BOOKKEEPING = set(RESUMABLE_FIELDS) - {"run.init_from", "run.init_optimizer"}
 
 
 def differing_fields(configs: dict[Path, dict]) -> dict[Path, str]:

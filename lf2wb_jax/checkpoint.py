@@ -57,6 +57,7 @@ RESUMABLE_FIELDS = (
     "run.fast_compile",
     "run.time_budget_min",
     "run.init_from",
+    "run.init_optimizer",
 )
 
 
@@ -406,16 +407,18 @@ def restore_policy(directory: str | Path, step: int | None = None) -> Any:
 
 def restore_compact(
     directory: str | Path,
-    abstract: Any,
+    abstract: Any | None,
     current_config: Mapping[str, Any] | None = None,
     step: int | None = None,
 ) -> tuple[Any, int]:
     """The compact item of checkpoint `step` (default latest) onto `abstract`'s shardings.
 
     `abstract` is the `compact_tree` of an abstract TrainState (ShapeDtypeStructs with
-    shardings); with `current_config` the stored config is checked first.
+    shardings), or None for the stored tree as nested dicts on this process's first device (a
+    warm start reads it so); with `current_config` the stored config is checked first.
     """
     if current_config is not None:
         step = check_config(directory, current_config, step)
-    tree, step = _restore_item(directory, step, COMPACT_ITEM, ocp.args.StandardRestore(abstract))
+    args = None if abstract is None else ocp.args.StandardRestore(abstract)
+    tree, step = _restore_item(directory, step, COMPACT_ITEM, args)
     return tree, step

@@ -58,8 +58,12 @@ class RunConfig:
     time_budget_min: float | None = None
     # Warm start (a fresh run only): parameters and observation statistics from this run dir /
     # checkpoint dir (full or compact), whose config may differ (a staged schedule); the
-    # optimiser, learning rate, curriculum and iteration count start afresh.
+    # curriculum and iteration count start afresh.
     init_from: str | None = None
+    # With init_from: also the source's Adam moments and adaptive learning rate (as rsl_rl's
+    # load(load_optimizer=True)). A fresh Adam's first steps move every parameter by about the
+    # full rate, which jolts a trained policy (and, through its latent, the estimator's output).
+    init_optimizer: bool = True
 
     def __post_init__(self) -> None:
         if self.env_name not in env_registry.names():

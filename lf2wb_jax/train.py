@@ -429,10 +429,15 @@ def train(
         if main:  # a fresh run has no history unless warm-started (below)
             (run_dir / HISTORY_FILE).unlink(missing_ok=True)
         if cfg.run.init_from is not None:
-            state, source_dir, source_step = _warm_start(state, Path(cfg.run.init_from))
+            state, source_dir, source_step = _warm_start(
+                state, Path(cfg.run.init_from), cfg.run.init_optimizer, cfg.ppo
+            )
             if main:
                 _record_history(run_dir, source_dir, source_step)
-                print(f"initialised parameters and normaliser from {cfg.run.init_from}")
+                what = "parameters, normaliser" + (
+                    ", optimiser and learning rate" if cfg.run.init_optimizer else ""
+                )
+                print(f"initialised {what} from {cfg.run.init_from}")
     else:
         state, start = _restore_newest(trainer, cfg, key, run_dir, points, damaged)
 
@@ -705,10 +710,14 @@ def _restore_newest(
     raise _none_restores(run_dir, damaged, "--resume: ")
 
 
+def _leaf_name(path: tuple) -> str:
+    """A leaf's path as "a/b/0/c", the same whether a level is a dict, a NamedTuple or a list
+    (Orbax restores an optimiser state's NamedTuples as dicts when read without a target)."""
+    return "/".join(str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k)))) for k in path)
+
+
 def _keyed_leaves(tree: Any) -> dict[str, Any]:
-    return {
-        jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(tree)
-    }
+    return {_leaf_name(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
 
 
 def _match_tree(target: Any, source: Any, what: str, origin: str) -> Any:
@@ -717,33 +726,47 @@ def _match_tree(target: Any, source: Any, what: str, origin: str) -> Any:
     problems = []
     paths = jax.tree_util.tree_leaves_with_path(target)
     for path, leaf in paths:
-        name = jax.tree_util.keystr(path)
+        name, shown = _leaf_name(path), jax.tree_util.keystr(path)
         if name not in have:
-            problems.append(f"{what}{name}: missing")
+            problems.append(f"{what}{shown}: missing")
         elif tuple(have[name].shape) != tuple(leaf.shape):
-            problems.append(f"{what}{name}: shape {tuple(have[name].shape)} != {tuple(leaf.shape)}")
+            problems.append(
+                f"{what}{shown}: shape {tuple(have[name].shape)} != {tuple(leaf.shape)}"
+            )
     if problems:
         raise ValueError(
             f"--init-from {origin}: its networks differ from this config's ({len(problems)} "
             "parameters): " + "; ".join(problems[:8]) + ("; ..." if len(problems) > 8 else "")
         )
     leaves = [
-        jax.device_put(jnp.asarray(have[jax.tree_util.keystr(p)], leaf.dtype), leaf.sharding)
+        jax.device_put(jnp.asarray(have[_leaf_name(p)], leaf.dtype), leaf.sharding)
         for p, leaf in paths
     ]
     return jax.tree_util.tree_unflatten(jax.tree.structure(target), leaves)
 
 
-def warm_start(state: ppo.TrainState, source: str | Path) -> ppo.TrainState:
+def warm_start(
+    state: ppo.TrainState,
+    source: str | Path,
+    optimizer: bool = False,
+    ppo_cfg: ppo.PPOConfig | None = None,
+) -> ppo.TrainState:
     """`state` with parameters and normaliser statistics from a run / checkpoint at `source`.
 
     The source's config may differ (env, curriculum, PPO schedule) as long as the networks have
-    the same parameter shapes; optimiser, learning rate, envs and iteration stay `state`'s.
+    the same parameter shapes. With `optimizer`, also the source's Adam moments and (if
+    `ppo_cfg` is adaptive) its learning rate, clipped to `ppo_cfg`'s [lr_min, lr_max]; envs and
+    iteration stay `state`'s.
     """
-    return _warm_start(state, Path(source))[0]
+    return _warm_start(state, Path(source), optimizer, ppo_cfg)[0]
 
 
-def _warm_start(state: ppo.TrainState, source: Path) -> tuple[ppo.TrainState, Path, int]:
+def _warm_start(
+    state: ppo.TrainState,
+    source: Path,
+    optimizer: bool = False,
+    ppo_cfg: ppo.PPOConfig | None = None,
+) -> tuple[ppo.TrainState, Path, int]:
     """`warm_start`, plus the checkpoint directory and step it read."""
     _, tree, directory, step = _read_policy(source, None)
     params = _match_tree(state.params, tree["params"], "params", str(source))
@@ -753,7 +776,46 @@ def _warm_start(state: ppo.TrainState, source: Path) -> tuple[ppo.TrainState, Pa
         mean=_match_tree(state.normaliser.mean, norm["mean"], "normaliser.mean", str(source)),
         var=_match_tree(state.normaliser.var, norm["var"], "normaliser.var", str(source)),
     )
-    return state._replace(params=params, normaliser=normaliser), directory, step
+    state = state._replace(params=params, normaliser=normaliser)
+    if optimizer:
+        state = _warm_optimizer(state, directory, step, str(source), ppo_cfg)
+    return state, directory, step
+
+
+def _warm_optimizer(
+    state: ppo.TrainState,
+    directory: Path,
+    step: int,
+    origin: str,
+    ppo_cfg: ppo.PPOConfig | None,
+) -> ppo.TrainState:
+    """`state` with the Adam moments (and adaptive learning rate) of checkpoint `step`.
+
+    They are read from its compact item (a full checkpoint's run has one of the same step
+    beside it); without one the optimiser stays fresh, said in one line on stderr.
+    """
+    compact_dir = directory
+    if not ckpt.has_item(directory, step, ckpt.COMPACT_ITEM):
+        compact_dir = directory.parent / COMPACT_DIR
+        if not (compact_dir.is_dir() and ckpt.has_item(compact_dir, step, ckpt.COMPACT_ITEM)):
+            print(
+                f"--init-from {origin}: no compact checkpoint of step {step}, so the optimiser "
+                "starts fresh",
+                file=sys.stderr,
+                flush=True,
+            )
+            return state
+    tree = ckpt.restore_compact(compact_dir, None, step=step)[0]
+    try:
+        opt_state = _match_tree(state.opt_state, tree["opt_state"], "opt_state", origin)
+    except ValueError as err:
+        raise ValueError(f"{err} (pass --run.no-init-optimizer for a fresh optimiser)") from None
+    lr = state.learning_rate
+    if ppo_cfg is not None and ppo_cfg.lr_schedule == "adaptive":
+        saved = float(jax.device_get(tree["learning_rate"]))
+        clipped = min(max(saved, ppo_cfg.lr_min), ppo_cfg.lr_max)
+        lr = jax.device_put(jnp.asarray(clipped, lr.dtype), lr.sharding)
+    return state._replace(opt_state=opt_state, learning_rate=lr)
 
 
 def _progress(cfg: TrainConfig, start: int, total: int) -> Any:

@@ -363,13 +363,32 @@ def test_init_from_warm_starts_a_run_with_another_env_config(fake_trainer, tmp_p
     )
     history_d = read_history(train(early, trainer=fake_trainer))
     assert [(r["iteration"], r[STAGE_KEY]) for r in history_d] == [(1, 0), (1, 1)]
+    assert _adam_counts(_compact(tmp_path / "d", 1)) == [
+        2 * staged.ppo.num_epochs * staged.ppo.num_minibatches
+    ] * 2
     # A fresh start in that directory without --init-from drops the stale history.
     shutil.rmtree(tmp_path / "d" / CHECKPOINT_DIR)
     shutil.rmtree(tmp_path / "d" / COMPACT_DIR)
     plain = fake_train_config(tmp_path / "d", **{"run.iterations": 1})
     assert [r[STAGE_KEY] for r in read_history(train(plain, trainer=fake_trainer))] == [0]
-    steps_per_update = staged.ppo.num_epochs * staged.ppo.num_minibatches
-    assert _adam_counts(_compact(run_dir, 1)) == [steps_per_update] * 2  # a fresh optimiser
+    # The optimiser went on from the source's (2 updates there, 1 here; from a run dir the full
+    # checkpoint is read and its compact twin gives the moments), and from its step-1 checkpoint
+    # after 1; the adaptive rate started at the source's, not the config's.
+    spu = staged.ppo.num_epochs * staged.ppo.num_minibatches
+    assert _adam_counts(_compact(run_dir, 1)) == [3 * spu] * 2
+    assert _adam_counts(_compact(tmp_path / "d", 1)) == [spu] * 2  # fresh, "plain" above
+    source_lr = float(_compact(source, 2)["learning_rate"])
+    assert source_lr != pytest.approx(staged.ppo.learning_rate)  # the schedule moved it there
+    assert float(start.learning_rate) == float(trainer.init(jax.random.PRNGKey(0)).learning_rate)
+    moved = warm_start(start, source, optimizer=True, ppo_cfg=staged.ppo)
+    assert float(moved.learning_rate) == pytest.approx(source_lr)
+    assert _adam_counts({"opt_state": moved.opt_state}) == [2 * spu] * 2
+    # --run.no-init-optimizer: Adam and the rate start afresh.
+    fresh = fake_train_config(
+        tmp_path / "e",
+        **{"run.iterations": 1, "run.init_from": str(source), "run.init_optimizer": False},
+    )
+    assert _adam_counts(_compact(train(fresh, trainer=fake_trainer), 1)) == [spu] * 2
     # Networks of another shape are refused, naming the parameter.
     state = trainer.init(jax.random.PRNGKey(0))
     params = jax.tree.map(lambda x: x, state.params)
