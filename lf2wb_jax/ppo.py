@@ -71,6 +71,10 @@ class PPOConfig:
     learning_rate: float = 1e-3
     lr_schedule: Literal["fixed", "adaptive"] = "adaptive"
     desired_kl: float = 0.01  # target of the adaptive-KL schedule
+    # Which KL drives the schedule: "policy", that of the whole policy (rsl_rl's; it includes
+    # the estimator's own steps, through the latent it feeds the actor), or "actor", the
+    # actor's alone (replayed on the rollout's stored estimator outputs). Both are logged.
+    schedule_kl: Literal["policy", "actor"] = "policy"
     lr_min: float = 1e-5
     lr_max: float = 1e-2
     max_grad_norm: float = 1.0  # clipped per part (estimator, actor-critic), not jointly
@@ -127,6 +131,10 @@ class PPOConfig:
             raise ValueError(f"ppo.max_grad_norm must be > 0, got {self.max_grad_norm!r}")
         if not self.obs_clip > 0.0:
             raise ValueError(f"ppo.obs_clip must be > 0, got {self.obs_clip!r}")
+        if self.schedule_kl not in ("policy", "actor"):
+            raise ValueError(
+                f"ppo.schedule_kl must be 'policy' or 'actor', got {self.schedule_kl!r}"
+            )
         if self.lr_min > self.lr_max:
             raise ValueError(f"ppo.lr_min ({self.lr_min}) must be <= ppo.lr_max ({self.lr_max})")
         if self.lr_schedule not in ("fixed", "adaptive"):
@@ -301,6 +309,9 @@ class Window(NamedTuple):
     truncation: jax.Array  # [K, B]
     final_value: jax.Array  # [K, B] V(final_obs), used where truncation = 1
     est_start: Any  # estimator state before step 0 (stop_gradient'ed in the loss)
+    # The rollout's estimator outputs (map, base_vel) [K, B, ...], the actor's latent inputs:
+    # the actor-only KL replays the actor on them (None: not stored, no actor-only KL).
+    rollout_est: Any = None
 
 
 class Networks(NamedTuple):
@@ -489,6 +500,7 @@ def collect_window(
             done,
             truncation,
             final_value,
+            (est_out.map, est_out.base_vel),
         )
         carry = (next_state, est_state, done > 0, keys, ep_ret, ep_len, frames)
         return carry, (step_data, finished, env_metrics, physics_ok)
@@ -506,7 +518,7 @@ def collect_window(
         _one_step, carry0, jnp.arange(num_steps, dtype=jnp.int32)
     )
     env_state, est_state, prev_done, keys, ep_ret, ep_len, frames = carry
-    window = Window(*data, est_start=state.est_state)
+    window = Window(*data[:-1], est_start=state.est_state, rollout_est=data[-1])
     dedup_metrics = {}
     if period is not None:
         obs = dict(window.obs, depth=frames[0])  # [F, B, H, W]: time-major like the rest
@@ -567,6 +579,7 @@ class Batch(NamedTuple):
     advantage: jax.Array
     ret: jax.Array
     est_start: Any  # [Bm, ...]
+    rollout_est: Any = None  # (map, base_vel) [Bm, K, ...] of the rollout, or None
 
 
 def minibatch_loss(
@@ -607,7 +620,9 @@ def minibatch_loss(
         + cfg.est_coef * est_loss
     )
     kl = jnp.mean(gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std))
-    aux = {
+    has_est = batch.rollout_est is not None
+    aux = {"ppo/kl_actor": actor_kl(params, nets, nobs, batch)} if has_est else {}
+    aux |= {
         "loss/total": total,
         "loss/policy": terms.policy,
         "loss/value": terms.value,
@@ -619,6 +634,20 @@ def minibatch_loss(
         "ppo/clip_fraction": terms.clip_fraction,
     }
     return total, aux
+
+
+def actor_kl(params: Any, nets: Networks, nobs: dict, batch: Batch) -> jax.Array:
+    """Mean KL(rollout || actor) [] with the actor fed the rollout's stored estimator outputs.
+
+    What the actor's own parameters changed, without the estimator's steps (which move the
+    policy through the latent whatever the actor's rate); no gradient flows from it.
+    """
+    est_map, est_vel = jax.lax.stop_gradient(batch.rollout_est)
+    mean, log_std = nets.actor_critic.actor(
+        jax.lax.stop_gradient(params["actor_critic"]), est_map, est_vel, nobs["proprio"]
+    )
+    log_std = jnp.broadcast_to(log_std, mean.shape)
+    return jnp.mean(gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std))
 
 
 PARTS = ("estimator", "actor_critic")  # the parameter subtrees, each clipped and stepped apart
@@ -711,6 +740,7 @@ def optimise_window(
         advantage=advantages,
         ret=returns,
         est_start=None,
+        rollout_est=window.rollout_est,
     )
     tx = make_optimizer(cfg)
     grad_fn = jax.value_and_grad(minibatch_loss, has_aux=True)
@@ -725,7 +755,8 @@ def optimise_window(
         # Local minibatch shares are equal, so the mean of local means is the global mean.
         grads = _reduce(grads, axis_name)
         aux = _reduce(aux, axis_name)
-        lr = adapt_learning_rate(lr, aux["ppo/kl"], cfg)
+        schedule_kl = aux["ppo/kl_actor"] if cfg.schedule_kl == "actor" else aux["ppo/kl"]
+        lr = adapt_learning_rate(lr, schedule_kl, cfg)
         updates, opt_state = tx.update(grads, opt_state, params)
         params = apply_updates(params, updates, lr, cfg)
         norms = {f"ppo/grad_norm_{name}": optax.tree.norm(grads[name]) for name in PARTS}

@@ -231,6 +231,7 @@ def test_minibatch_assignment_is_device_count_independent():
         ("num_minibatches", 0),
         ("clip_eps", 0.0),
         ("lr_schedule", "cosine"),
+        ("schedule_kl", "both"),
         ("num_envs", 7),
     ],
 )
@@ -305,6 +306,7 @@ def _batch(cfg, nets, state, window):
         advantage=swap(adv),
         ret=swap(ret),
         est_start=window.est_start,
+        rollout_est=jax.tree.map(swap, window.rollout_est),
     )
 
 
@@ -349,6 +351,57 @@ def test_replay_reproduces_rollout_policy_exactly(replay):
     _, aux, _ = replay
     np.testing.assert_allclose(aux["ppo/kl"], 0.0, atol=1e-6)
     np.testing.assert_allclose(aux["ppo/clip_fraction"], 0.0)
+
+
+def _nudged(params, part, scale, seed):
+    """`params` with every leaf of params[part] moved by scale x N(0, 1)."""
+    leaves, treedef = jax.tree.flatten(params[part])
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+    moved = [
+        x + scale * jax.random.normal(k, x.shape, x.dtype)
+        for x, k in zip(leaves, keys, strict=True)
+    ]
+    return dict(params, **{part: jax.tree.unflatten(treedef, moved)})
+
+
+def test_actor_kl_leaves_out_the_estimators_steps(two_windows, replay):
+    """The actor-only KL replays the actor on the rollout's stored estimator outputs: an estimator
+    change moves the policy's KL but not the actor's; an actor change moves both equally."""
+    cfg, nets, _, state1, _, _ = two_windows
+    batch, aux, _ = replay
+    np.testing.assert_allclose(aux["ppo/kl_actor"], 0.0, atol=1e-6)
+    loss = jax.jit(lambda p: ppo.minibatch_loss(p, cfg, nets, state1.normaliser, batch)[1])
+    est_moved = loss(_nudged(state1.params, "estimator", 0.3, 1))
+    assert float(est_moved["ppo/kl"]) > 1e-4
+    np.testing.assert_allclose(est_moved["ppo/kl_actor"], 0.0, atol=1e-7)
+    actor_moved = loss(_nudged(state1.params, "actor_critic", 0.1, 2))
+    assert float(actor_moved["ppo/kl_actor"]) > 1e-4
+    np.testing.assert_allclose(actor_moved["ppo/kl_actor"], actor_moved["ppo/kl"], rtol=1e-5)
+
+
+def test_schedule_kl_actor_ignores_the_estimator_drift(two_windows):
+    """With a fast estimator and a slow actor, the policy's KL cuts the rate while the actor's
+    lets it grow (`ppo.schedule_kl`)."""
+    import dataclasses
+
+    cfg, nets, _, state1, _, w2 = two_windows
+    base = dataclasses.replace(
+        cfg, learning_rate=1e-6, lr_min=1e-7, estimator_learning_rate=0.3, desired_kl=1e-3
+    )
+    last_value = jnp.zeros(w2.reward.shape[1])
+    state = state1._replace(learning_rate=jnp.asarray(1e-6, jnp.float32))
+    rates = {}
+    for mode in ("policy", "actor"):
+        run = dataclasses.replace(base, schedule_kl=mode)
+        new, metrics = jax.jit(
+            lambda s, w, run=run: ppo.optimise_window(run, nets, s, w, last_value)
+        )(state, w2)
+        rates[mode] = float(new.learning_rate)
+        assert float(metrics["ppo/kl"]) > 2 * run.desired_kl  # the estimator moved the policy
+    assert rates["policy"] < 1e-6  # cut by the estimator's drift
+    # Raised, never cut: the actor's KL at this rate is far below desired_kl / 2 (a step whose KL
+    # is exactly 0, as the first minibatch's at the rollout's own parameters, leaves the rate).
+    assert rates["actor"] >= 1e-6 * 1.5
 
 
 def test_real_env_window_stores_each_frame_once_and_replays_exactly(tiny_trainer):
