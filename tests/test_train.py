@@ -363,9 +363,10 @@ def test_init_from_warm_starts_a_run_with_another_env_config(fake_trainer, tmp_p
     )
     history_d = read_history(train(early, trainer=fake_trainer))
     assert [(r["iteration"], r[STAGE_KEY]) for r in history_d] == [(1, 0), (1, 1)]
-    assert _adam_counts(_compact(tmp_path / "d", 1)) == [
-        2 * staged.ppo.num_epochs * staged.ppo.num_minibatches
-    ] * 2
+    assert (
+        _adam_counts(_compact(tmp_path / "d", 1))
+        == [2 * staged.ppo.num_epochs * staged.ppo.num_minibatches] * 2
+    )
     # A fresh start in that directory without --init-from drops the stale history.
     shutil.rmtree(tmp_path / "d" / CHECKPOINT_DIR)
     shutil.rmtree(tmp_path / "d" / COMPACT_DIR)
