@@ -71,10 +71,12 @@ class PPOConfig:
     learning_rate: float = 1e-3
     lr_schedule: Literal["fixed", "adaptive"] = "adaptive"
     desired_kl: float = 0.01  # target of the adaptive-KL schedule
-    # Which KL drives the schedule: "policy", that of the whole policy (rsl_rl's; it includes
-    # the estimator's own steps, through the latent it feeds the actor), or "actor", the
-    # actor's alone (replayed on the rollout's stored estimator outputs). Both are logged.
-    schedule_kl: Literal["policy", "actor"] = "policy"
+    # Which KL drives the schedule: "actor", the actor's alone (replayed on the rollout's stored
+    # estimator outputs), or "policy", the whole policy's (rsl_rl's rule; it includes the
+    # estimator's own fixed-rate steps, through the latent it feeds the actor, which no cut of
+    # the actor's rate undoes: measured, they alone gave KL 0.039 per update and the "policy"
+    # rule cut the rate to lr_min within one update; docs/training.md, session 7). Both logged.
+    schedule_kl: Literal["policy", "actor"] = "actor"
     lr_min: float = 1e-5
     lr_max: float = 1e-2
     max_grad_norm: float = 1.0  # clipped per part (estimator, actor-critic), not jointly

@@ -434,9 +434,10 @@ def train(
             )
             if main:
                 _record_history(run_dir, source_dir, source_step)
-                what = "parameters, normaliser" + (
-                    ", optimiser and learning rate" if cfg.run.init_optimizer else ""
-                )
+                carried = cfg.run.init_optimizer
+                what = "parameters, normaliser" + (", optimiser" if carried else "")
+                if carried and cfg.ppo.lr_schedule == "adaptive":
+                    what += " and learning rate"
                 print(f"initialised {what} from {cfg.run.init_from}")
     else:
         state, start = _restore_newest(trainer, cfg, key, run_dir, points, damaged)
