@@ -622,9 +622,7 @@ def minibatch_loss(
         + cfg.est_coef * est_loss
     )
     kl = jnp.mean(gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std))
-    has_est = batch.rollout_est is not None
-    aux = {"ppo/kl_actor": actor_kl(params, nets, nobs, batch)} if has_est else {}
-    aux |= {
+    aux = {
         "loss/total": total,
         "loss/policy": terms.policy,
         "loss/value": terms.value,
@@ -635,6 +633,8 @@ def minibatch_loss(
         "ppo/kl": kl,
         "ppo/clip_fraction": terms.clip_fraction,
     }
+    if batch.rollout_est is not None:
+        aux["ppo/kl_actor"] = actor_kl(params, nets, nobs, batch)
     return total, aux
 
 

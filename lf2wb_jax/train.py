@@ -429,16 +429,11 @@ def train(
         if main:  # a fresh run has no history unless warm-started (below)
             (run_dir / HISTORY_FILE).unlink(missing_ok=True)
         if cfg.run.init_from is not None:
-            state, source_dir, source_step = _warm_start(
-                state, Path(cfg.run.init_from), cfg.run.init_optimizer, cfg.ppo
-            )
+            warm = _warm_start(state, Path(cfg.run.init_from), cfg.run.init_optimizer, cfg.ppo)
+            state, source_dir, source_step, carried = warm
             if main:
                 _record_history(run_dir, source_dir, source_step)
-                carried = cfg.run.init_optimizer
-                what = "parameters, normaliser" + (", optimiser" if carried else "")
-                if carried and cfg.ppo.lr_schedule == "adaptive":
-                    what += " and learning rate"
-                print(f"initialised {what} from {cfg.run.init_from}")
+                print(f"initialised {', '.join(carried)} from {cfg.run.init_from}")
     else:
         state, start = _restore_newest(trainer, cfg, key, run_dir, points, damaged)
 
@@ -767,8 +762,8 @@ def _warm_start(
     source: Path,
     optimizer: bool = False,
     ppo_cfg: ppo.PPOConfig | None = None,
-) -> tuple[ppo.TrainState, Path, int]:
-    """`warm_start`, plus the checkpoint directory and step it read."""
+) -> tuple[ppo.TrainState, Path, int, tuple[str, ...]]:
+    """`warm_start`, plus the checkpoint directory and step it read and what it carried over."""
     _, tree, directory, step = _read_policy(source, None)
     params = _match_tree(state.params, tree["params"], "params", str(source))
     norm = tree["normaliser"]
@@ -778,9 +773,11 @@ def _warm_start(
         var=_match_tree(state.normaliser.var, norm["var"], "normaliser.var", str(source)),
     )
     state = state._replace(params=params, normaliser=normaliser)
+    carried: tuple[str, ...] = ("parameters", "normaliser")
     if optimizer:
-        state = _warm_optimizer(state, directory, step, str(source), ppo_cfg)
-    return state, directory, step
+        state, more = _warm_optimizer(state, directory, step, str(source), ppo_cfg)
+        carried += more
+    return state, directory, step, carried
 
 
 def _warm_optimizer(
@@ -789,8 +786,9 @@ def _warm_optimizer(
     step: int,
     origin: str,
     ppo_cfg: ppo.PPOConfig | None,
-) -> ppo.TrainState:
-    """`state` with the Adam moments (and adaptive learning rate) of checkpoint `step`.
+) -> tuple[ppo.TrainState, tuple[str, ...]]:
+    """`state` with the Adam moments (and adaptive learning rate) of checkpoint `step`, and the
+    names of what it took.
 
     They are read from its compact item (a full checkpoint's run has one of the same step
     beside it); without one the optimiser stays fresh, said in one line on stderr.
@@ -805,18 +803,21 @@ def _warm_optimizer(
                 file=sys.stderr,
                 flush=True,
             )
-            return state
+            return state, ()
     tree = ckpt.restore_compact(compact_dir, None, step=step)[0]
     try:
         opt_state = _match_tree(state.opt_state, tree["opt_state"], "opt_state", origin)
     except ValueError as err:
         raise ValueError(f"{err} (pass --run.no-init-optimizer for a fresh optimiser)") from None
-    lr = state.learning_rate
-    if ppo_cfg is not None and ppo_cfg.lr_schedule == "adaptive":
-        saved = float(jax.device_get(tree["learning_rate"]))
-        clipped = min(max(saved, ppo_cfg.lr_min), ppo_cfg.lr_max)
-        lr = jax.device_put(jnp.asarray(clipped, lr.dtype), lr.sharding)
-    return state._replace(opt_state=opt_state, learning_rate=lr)
+    state = state._replace(opt_state=opt_state)
+    if ppo_cfg is None or ppo_cfg.lr_schedule != "adaptive":
+        return state, ("optimiser",)
+    saved = float(jax.device_get(tree["learning_rate"]))
+    clipped = min(max(saved, ppo_cfg.lr_min), ppo_cfg.lr_max)
+    lr = jax.device_put(
+        jnp.asarray(clipped, state.learning_rate.dtype), state.learning_rate.sharding
+    )
+    return state._replace(learning_rate=lr), ("optimiser", "learning rate")
 
 
 def _progress(cfg: TrainConfig, start: int, total: int) -> Any:
