@@ -9,7 +9,9 @@
 #   bash benchmarks/gpu_train.sh compare MIN [ARGS]  runs side by side on one GPU, each arm
 #                                                    ENVS:MINIBATCHES (ARMS="4096:64 1024:16") or
 #                                                    NAME=--FLAG=VALUE[,--FLAG=VALUE] (no commas in
-#                                                    values), arms separated by spaces or newlines
+#                                                    values; a tuple field's values as their own
+#                                                    items: --FLAG,V1,V2,V3), arms separated by
+#                                                    spaces or newlines
 #   bash benchmarks/gpu_train.sh start MIN [ARGS]    a fresh paper-preset run (runs/deltanet)
 #   bash benchmarks/gpu_train.sh continue MIN [ARGS] resume runs/deltanet (this machine, if warm) or
 #                                                    pretrained/deltanet (the committed compact one);
@@ -87,7 +89,7 @@ case $mode in
       if [[ $arm =~ ^([0-9]+):([0-9]+)$ ]]; then
         names+=("e${BASH_REMATCH[1]}m${BASH_REMATCH[2]}")
         flags+=("--ppo.num-envs=${BASH_REMATCH[1]},--ppo.num-minibatches=${BASH_REMATCH[2]}")
-      elif [[ $arm =~ ^([A-Za-z0-9_]+)=(--[^,]+(,--[^,]+)*)$ ]]; then
+      elif [[ $arm =~ ^([A-Za-z0-9_]+)=(--[^,]+(,[^,]+)*)$ ]]; then
         if [ "${BASH_REMATCH[1]}" = deltanet ]; then  # start/continue's run, not to be replaced
           echo "ARMS: 'deltanet' is reserved for start/continue; name the arm otherwise" >&2
           exit 2
@@ -95,7 +97,7 @@ case $mode in
         names+=("${BASH_REMATCH[1]}")
         flags+=("${BASH_REMATCH[2]}")
       else
-        echo "ARMS: '$arm' is neither ENVS:MINIBATCHES nor NAME=--FLAG[,--FLAG]" >&2
+        echo "ARMS: '$arm' is neither ENVS:MINIBATCHES nor NAME=--FLAG[,--FLAG|,VALUE]" >&2
         exit 2
       fi
     done

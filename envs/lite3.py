@@ -8,6 +8,7 @@ seconds, heading held at the lane direction. Physics 5 ms x 4 substeps with expl
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -103,8 +104,22 @@ class ControlConfig:
     # Which robot geoms collide with the terrain in the physics (the rest are detected
     # geometrically for rewards/termination only): "feet", "feet_shanks" or "all".
     collision: str = "feet_shanks"
+    # The PD targets at zero action. The Isaac Lab pose on all four legs puts the com 1.5 cm
+    # behind the feet's centre; a hind pose of (0, -0.75, 1.3) centres it at the same height
+    # (docs/env.md, "The default pose"). HipX is mirrored on the right legs.
+    default_pose_front: tuple[float, float, float] = C.DEFAULT_POSE[:3]
+    """Front legs' (HipX, HipY, Knee) at zero action, rad (HipX > 0 spreads the feet)."""
+    default_pose_hind: tuple[float, float, float] = C.DEFAULT_POSE[6:9]
+    """Hind legs' (HipX, HipY, Knee) at zero action, rad (HipX > 0 spreads the feet)."""
 
     def __post_init__(self) -> None:
+        for name in ("default_pose_front", "default_pose_hind"):
+            pose = getattr(self, name)
+            if len(pose) != 3 or not all(math.isfinite(float(v)) for v in pose):
+                raise ValueError(
+                    f"ControlConfig.{name} must be 3 finite angles (HipX, HipY, Knee) in rad, "
+                    f"got {pose!r}"
+                )
         for name in ("kp", "physics_dt", "action_scale", "hipx_scale", "action_clip"):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f"ControlConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -121,6 +136,12 @@ class ControlConfig:
     def dt(self) -> float:
         """Control step (s)."""
         return self.physics_dt * self.n_substeps
+
+    @property
+    def default_pose(self) -> tuple[float, ...]:
+        """The 12 joint targets at zero action (rad, `C.JOINT_NAMES` order: FL, FR, HL, HR)."""
+        (fx, fy, fk), (hx, hy, hk) = self.default_pose_front, self.default_pose_hind
+        return tuple(float(v) for v in (fx, fy, fk, -fx, fy, fk, hx, hy, hk, -hx, hy, hk))
 
 
 @dataclass(frozen=True)
@@ -307,6 +328,31 @@ def _wrap(a: jax.Array) -> jax.Array:
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
+def pose_base_height(model: mujoco.MjModel, q: np.ndarray) -> float:
+    """Base height (m) over flat ground at which the lowest foot of joint pose q [12] touches it."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = 0.0
+    data.qpos[3] = 1.0  # upright, base at the origin
+    data.qpos[7:] = q
+    mujoco.mj_kinematics(model, data)
+    feet_z = [data.site(name).xpos[2] for name in C.FOOT_SITES]
+    return float(C.FOOT_RADIUS - min(feet_z))
+
+
+def _check_pose_in_range(q: np.ndarray, joint_range: np.ndarray) -> None:
+    """Raise naming the joint when the default pose lies outside the model's joint range."""
+    bad = [
+        f"{name}={v:.3f} not in [{lo:.3f}, {hi:.3f}]"
+        for name, v, (lo, hi) in zip(C.JOINT_NAMES, q, joint_range, strict=True)
+        if not lo <= v <= hi
+    ]
+    if bad:
+        raise ValueError(
+            "ControlConfig.default_pose_front/default_pose_hind put joints outside their range: "
+            + ", ".join(bad)
+        )
+
+
 class Lite3Env(Env):
     """Single-env Lite3 forward-then-backward task; jit and vmap it (see envs.wrappers)."""
 
@@ -322,11 +368,15 @@ class Lite3Env(Env):
         self._foot_sites = np.array([m.site(n).id for n in C.FOOT_SITES])
         self._thigh_bodies = np.array([m.body(n).id for n in C.THIGH_BODIES])
         self._shank_bodies = np.array([m.body(n).id for n in C.SHANK_BODIES])
-        self._q0 = jnp.array(C.DEFAULT_POSE, jnp.float32)
         self._limits = jnp.array(C.TORQUE_LIMITS, jnp.float32)
         jnt = np.array([m.joint(n).id for n in C.JOINT_NAMES])
         self._q_low = jnp.asarray(m.jnt_range[jnt, 0], jnp.float32)
         self._q_high = jnp.asarray(m.jnt_range[jnt, 1], jnp.float32)
+        q0 = np.asarray(cfg.control.default_pose)
+        _check_pose_in_range(q0, m.jnt_range[jnt])
+        self._q0 = jnp.asarray(q0, jnp.float32)
+        # Episodes start with the lowest foot just touching the start cell (+ init_height).
+        self._start_height = pose_base_height(m, q0)
         ctl = cfg.control
         self._action_scale = jnp.array(
             [ctl.action_scale * ctl.hipx_scale, ctl.action_scale, ctl.action_scale] * 4
@@ -402,7 +452,7 @@ class Lite3Env(Env):
             keys[0], (), minval=-cfg.command.init_yaw, maxval=cfg.command.init_yaw
         )
         quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
-        base = start + jnp.array([0.0, 0.0, C.NOMINAL_BASE_HEIGHT + cfg.episode.init_height])
+        base = start + jnp.array([0.0, 0.0, self._start_height + cfg.episode.init_height])
         noise = cfg.episode.joint_noise
         q = self._q0 + jax.random.uniform(keys[1], (12,), minval=-noise, maxval=noise)
         q = jnp.clip(q, self._q_low, self._q_high)

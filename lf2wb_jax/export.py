@@ -188,7 +188,7 @@ def make_policy_step(policy: Any) -> PolicyStep:
     ctl, cam = env_cfg.control, env_cfg.camera
     h_d, w_d = cam.height, cam.width
     map_shape = tuple(cfg.estimator.map_shape)
-    q0 = np.asarray(C.DEFAULT_POSE, np.float32)
+    q0 = np.asarray(ctl.default_pose, np.float32)
     scale = np.asarray([ctl.action_scale * ctl.hipx_scale, ctl.action_scale, ctl.action_scale] * 4)
     scale = scale.astype(np.float32)
 

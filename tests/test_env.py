@@ -173,7 +173,7 @@ def test_proprio_is_exactly_the_deployable_layout(tiny_env_batch, fresh):
             [
                 _quat_rotate_inv(qpos[3:7], np.array([0, 0, -1.0])),
                 qvel[3:6],
-                qpos[7:] - np.asarray(C.DEFAULT_POSE),
+                qpos[7:] - np.asarray(env.cfg.control.default_pose),
                 qvel[6:],
                 np.asarray(a[i]),
                 np.asarray(s.info["command"][i]),
@@ -503,6 +503,49 @@ def test_bad_inputs_raise_clear_errors(tiny_env_batch, fresh):
         envs.make(config=envs.tiny_config(), control={"kpp": 1.0})
     with pytest.raises(ValueError, match="lane_length"):
         envs.make(config=envs.tiny_config(), command={"t_forward": 30.0})
+
+
+def test_default_pose_fields_order_and_errors():
+    """Front/hind triples -> 12 targets in JOINT_NAMES order, HipX mirrored on the right legs."""
+    assert lite3.ControlConfig().default_pose == C.DEFAULT_POSE
+    pose = lite3.ControlConfig(
+        default_pose_front=(0.1, -0.6, 1.2), default_pose_hind=(0.2, -0.7, 1.4)
+    ).default_pose
+    expected = {"FL": (0.1, -0.6, 1.2), "FR": (-0.1, -0.6, 1.2)}
+    expected |= {"HL": (0.2, -0.7, 1.4), "HR": (-0.2, -0.7, 1.4)}
+    for name, value in zip(C.JOINT_NAMES, pose, strict=True):
+        leg, joint = name.split("_")
+        assert value == expected[leg][("HipX", "HipY", "Knee").index(joint)], name
+    with pytest.raises(ValueError, match="ControlConfig.default_pose_hind must be 3 finite"):
+        lite3.ControlConfig(default_pose_hind=(0.0, -0.75))
+    with pytest.raises(ValueError, match="ControlConfig.default_pose_front must be 3 finite"):
+        lite3.ControlConfig(default_pose_front=(0.0, float("nan"), 1.3))
+    with pytest.raises(ValueError, match=r"HL_Knee=9\.000 not in"):
+        envs.make(config=envs.tiny_config(), control={"default_pose_hind": (0.0, -0.75, 9.0)})
+
+
+def test_start_height_puts_the_lowest_feet_on_the_ground(tiny_env):
+    """A longer hind pose: MuJoCo's own collision finds exactly the hind feet touching."""
+    assert lite3.pose_base_height(tiny_env.mj_model, np.asarray(C.DEFAULT_POSE)) == pytest.approx(
+        C.NOMINAL_BASE_HEIGHT, abs=1e-4
+    )
+    ctl = lite3.ControlConfig(default_pose_hind=(0.0, -0.55, 1.1))  # hind legs 2.3 cm longer
+    model = tiny_env.mj_model
+    height = lite3.pose_base_height(model, np.asarray(ctl.default_pose))
+    assert C.NOMINAL_BASE_HEIGHT + 0.02 < height < C.NOMINAL_BASE_HEIGHT + 0.025
+    data = mujoco.MjData(model)
+    start = np.asarray(lite3.lane_start(tiny_env.cfg.terrain, 0, 0))  # a flat pad at z = 0
+    data.qpos[:3] = start + np.array([0.0, 0.0, height - 1e-3])  # 1 mm into the ground
+    data.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+    data.qpos[7:] = ctl.default_pose
+    mujoco.mj_forward(model, data)
+    terrain = model.geom(C.TERRAIN_GEOM).id
+    touching = {}
+    for c in data.contact[: data.ncon]:
+        if terrain in (c.geom1, c.geom2):
+            touching[model.geom(c.geom2 if c.geom1 == terrain else c.geom1).name] = c.dist
+    assert set(touching) == {"HL_foot", "HR_foot"}
+    np.testing.assert_allclose(list(touching.values()), -1e-3, atol=2e-4)
 
 
 def test_registry_overrides_reach_the_config():

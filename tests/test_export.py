@@ -86,7 +86,7 @@ def _episode(cfg, steps: int = STEPS) -> dict[str, np.ndarray]:
 def _reference(policy: train.LoadedPolicy, episode: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """LoadedPolicy.act over the episode (batch 1) + the env's clip and joint-target map."""
     ctl = policy.config.env.control
-    q0 = np.asarray(C.DEFAULT_POSE, np.float32)
+    q0 = np.asarray(ctl.default_pose, np.float32)
     scale = np.tile([ctl.action_scale * ctl.hipx_scale, ctl.action_scale, ctl.action_scale], 4)
     priv = {"params": jnp.zeros((1, 9))}
 
