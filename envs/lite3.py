@@ -138,6 +138,12 @@ class ControlConfig:
         return self.physics_dt * self.n_substeps
 
     @property
+    def joint_action_scale(self) -> tuple[float, ...]:
+        """Rad per unit action for the 12 joints (`C.JOINT_NAMES` order; HipX x hipx_scale)."""
+        s = float(self.action_scale)
+        return (s * float(self.hipx_scale), s, s) * 4
+
+    @property
     def default_pose(self) -> tuple[float, ...]:
         """The 12 joint targets at zero action (rad, `C.JOINT_NAMES` order: FL, FR, HL, HR)."""
         (fx, fy, fk), (hx, hy, hk) = self.default_pose_front, self.default_pose_hind
@@ -378,9 +384,7 @@ class Lite3Env(Env):
         # Episodes start with the lowest foot just touching the start cell (+ init_height).
         self._start_height = pose_base_height(m, q0)
         ctl = cfg.control
-        self._action_scale = jnp.array(
-            [ctl.action_scale * ctl.hipx_scale, ctl.action_scale, ctl.action_scale] * 4
-        )
+        self._action_scale = jnp.array(ctl.joint_action_scale)
         self._torso_probes = jnp.asarray(np.concatenate([_box_lattice(*b) for b in C.TORSO_BOXES]))
         self._thigh_probes = jnp.asarray(_box_lattice(*C.THIGH_BOX))
         # Shank capsule axis points (shank frame), checked with the capsule radius.
@@ -800,3 +804,5 @@ def _without_depth(obs: dict[str, Any]) -> dict[str, Any]:
 
 # gravity(3) ang_vel(3) q-q0(12) dq(12) last_action(12) command(3)
 PROPRIO_SIZE: int = 3 + 3 + 12 + 12 + 12 + 3
+PROPRIO_JOINT_POS = slice(6, 18)  # q - q0, rad
+PROPRIO_LAST_ACTION = slice(30, 42)  # the last clipped action, action units

@@ -189,8 +189,7 @@ def make_policy_step(policy: Any) -> PolicyStep:
     h_d, w_d = cam.height, cam.width
     map_shape = tuple(cfg.estimator.map_shape)
     q0 = np.asarray(ctl.default_pose, np.float32)
-    scale = np.asarray([ctl.action_scale * ctl.hipx_scale, ctl.action_scale, ctl.action_scale] * 4)
-    scale = scale.astype(np.float32)
+    scale = np.asarray(ctl.joint_action_scale, np.float32)
 
     init1 = policy.estimator.initial_state(1)
     leaves_with_path, treedef = jax.tree_util.tree_flatten_with_path(init1)

@@ -30,8 +30,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from envs.lite3 import ControlConfig
+from lf2wb_jax import action_map, ppo
 from lf2wb_jax import checkpoint as ckpt
-from lf2wb_jax import ppo
 from lf2wb_jax.config import TrainConfig, from_dict, parse_args, save_config, to_dict
 from lf2wb_jax.jax_setup import device_description
 from lf2wb_jax.normalizer import NormaliserState, normalise
@@ -429,11 +430,20 @@ def train(
         if main:  # a fresh run has no history unless warm-started (below)
             (run_dir / HISTORY_FILE).unlink(missing_ok=True)
         if cfg.run.init_from is not None:
-            warm = _warm_start(state, Path(cfg.run.init_from), cfg.run.init_optimizer, cfg.ppo)
+            warm = _warm_start(
+                state, Path(cfg.run.init_from), cfg.run.init_optimizer, cfg.ppo, cfg.env.control
+            )
             state, source_dir, source_step, carried = warm
             if main:
                 _record_history(run_dir, source_dir, source_step)
-                print(f"initialised {', '.join(carried)} from {cfg.run.init_from}")
+                names = ", ".join(c for c in carried if c != REMAPPED)
+                print(f"initialised {names} from {cfg.run.init_from}")
+                if REMAPPED in carried:
+                    print(
+                        "  its default pose or action scale differs from this run's: the actor's "
+                        "output layer and the normaliser were re-expressed to command the same "
+                        "joint targets (lf2wb_jax.action_map)"
+                    )
     else:
         state, start = _restore_newest(trainer, cfg, key, run_dir, points, damaged)
 
@@ -741,20 +751,26 @@ def _match_tree(target: Any, source: Any, what: str, origin: str) -> Any:
     return jax.tree_util.tree_unflatten(jax.tree.structure(target), leaves)
 
 
+REMAPPED = "remapped actions"  # in _warm_start's carried names: the action map was re-expressed
+
+
 def warm_start(
     state: ppo.TrainState,
     source: str | Path,
     optimizer: bool = False,
     ppo_cfg: ppo.PPOConfig | None = None,
+    control: ControlConfig | None = None,
 ) -> ppo.TrainState:
     """`state` with parameters and normaliser statistics from a run / checkpoint at `source`.
 
     The source's config may differ (env, curriculum, PPO schedule) as long as the networks have
     the same parameter shapes. With `optimizer`, also the source's Adam moments and (if
     `ppo_cfg` is adaptive) its learning rate, clipped to `ppo_cfg`'s [lr_min, lr_max]; envs and
-    iteration stay `state`'s.
+    iteration stay `state`'s. With `control` (this run's) differing from the source's in the
+    default pose or action scale, the policy is re-expressed to command the same joint targets
+    (`lf2wb_jax.action_map`).
     """
-    return _warm_start(state, Path(source), optimizer, ppo_cfg)[0]
+    return _warm_start(state, Path(source), optimizer, ppo_cfg, control)[0]
 
 
 def _warm_start(
@@ -762,9 +778,10 @@ def _warm_start(
     source: Path,
     optimizer: bool = False,
     ppo_cfg: ppo.PPOConfig | None = None,
+    control: ControlConfig | None = None,
 ) -> tuple[ppo.TrainState, Path, int, tuple[str, ...]]:
     """`warm_start`, plus the checkpoint directory and step it read and what it carried over."""
-    _, tree, directory, step = _read_policy(source, None)
+    source_cfg, tree, directory, step = _read_policy(source, None)
     params = _match_tree(state.params, tree["params"], "params", str(source))
     norm = tree["normaliser"]
     normaliser = NormaliserState(
@@ -772,8 +789,19 @@ def _warm_start(
         mean=_match_tree(state.normaliser.mean, norm["mean"], "normaliser.mean", str(source)),
         var=_match_tree(state.normaliser.var, norm["var"], "normaliser.var", str(source)),
     )
-    state = state._replace(params=params, normaliser=normaliser)
     carried: tuple[str, ...] = ("parameters", "normaliser")
+    old_control = source_cfg.env.control
+    if control is not None and not action_map.is_identity(
+        *action_map.action_map_change(old_control, control)
+    ):
+        moved, moved_norm = action_map.remap_policy(params, normaliser, old_control, control)
+        params = _match_tree(params, moved, "params", str(source))
+        normaliser = normaliser._replace(
+            mean=_match_tree(normaliser.mean, moved_norm.mean, "normaliser.mean", str(source)),
+            var=_match_tree(normaliser.var, moved_norm.var, "normaliser.var", str(source)),
+        )
+        carried += (REMAPPED,)
+    state = state._replace(params=params, normaliser=normaliser)
     if optimizer:
         state, more = _warm_optimizer(state, directory, step, str(source), ppo_cfg)
         carried += more

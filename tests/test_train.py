@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -245,6 +246,25 @@ def test_real_tiny_trainer_runs_and_loads(tiny_trainer, tmp_path):
     saved = jax.tree.leaves((compact.params, compact.normaliser))
     for a, b in zip(saved, jax.tree.leaves((policy.params, policy.normaliser)), strict=True):
         np.testing.assert_array_equal(a, b)
+    # A warm start onto another default pose re-expresses the actions (tests/test_action_map.py
+    # checks the targets): here, that warm_start applies it to the trainer's own trees.
+    from lf2wb_jax import action_map
+    from lf2wb_jax.train import warm_start
+
+    hind = dataclasses.replace(cfg.env.control, default_pose_hind=(0.0, -0.75, 1.3))
+    moved = warm_start(tiny_trainer.init(jax.random.PRNGKey(2)), run_dir, control=hind)
+    want, want_norm = action_map.remap_policy(
+        policy.params, policy.normaliser, cfg.env.control, hind
+    )
+    got = jax.tree.leaves((moved.params, moved.normaliser.mean, moved.normaliser.var))
+    ref = jax.tree.leaves((want, want_norm.mean, want_norm.var))
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    out = moved.params["actor_critic"]["actor"]["params"]["mlp"]
+    bias = np.asarray(out[max(out, key=lambda n: int(n.split("_")[1]))]["bias"])
+    trained_out = policy.params["actor_critic"]["actor"]["params"]["mlp"]
+    trained_bias = np.asarray(trained_out[max(out, key=lambda n: int(n.split("_")[1]))]["bias"])
+    np.testing.assert_allclose(bias - trained_bias, [0, 0, 0] * 2 + [0, 0.4, 0] * 2, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------------
