@@ -64,3 +64,13 @@ def test_compare_rejects_bad_arms_before_installing_or_training(tmp_path, arms, 
     # No python3 ran: neither the wheel check nor any training started.
     assert not (tmp_path / "python3_calls").exists()
     assert not any((tmp_path / "r").iterdir())
+
+
+def test_compare_passes_an_arms_items_as_separate_arguments(tmp_path):
+    """A tuple field's values follow its flag as their own items (tyro reads them so)."""
+    _compare(tmp_path, "hind=--env.control.default-pose-hind,0,-0.75,1.3,--seed=3")
+    calls = (tmp_path / "python3_calls").read_text().splitlines()
+    trains = [c for c in calls if c.startswith("train.py")]
+    assert len(trains) == 1, calls
+    assert " --env.control.default-pose-hind 0 -0.75 1.3 --seed=3 " in f" {trains[0]} ", trains
+    assert f"--run-dir {tmp_path / 'r' / 'hind'}" in trains[0]
