@@ -31,7 +31,7 @@ def action_map_change(old: ControlConfig, new: ControlConfig) -> tuple[np.ndarra
     return s_old / s_new, (q0_old - q0_new) / s_new
 
 
-def is_identity(k: np.ndarray, c: np.ndarray) -> bool:
+def _is_identity(k: np.ndarray, c: np.ndarray) -> bool:
     """Whether (k, c) leaves every action as it is."""
     return bool(np.all(k == 1.0) and np.all(c == 0.0))
 
@@ -45,7 +45,7 @@ def remap_policy(
     statistics must be the env's 45-vector layout (`envs.lite3.PROPRIO_SIZE`).
     """
     k, c = action_map_change(old, new)
-    if is_identity(k, c):
+    if _is_identity(k, c):
         return params, normaliser
     actor = params["actor_critic"]["actor"]["params"]
     out_name = max(actor["mlp"], key=lambda name: int(name.rsplit("_", 1)[1]))  # the last Dense

@@ -790,17 +790,17 @@ def _warm_start(
         var=_match_tree(state.normaliser.var, norm["var"], "normaliser.var", str(source)),
     )
     carried: tuple[str, ...] = ("parameters", "normaliser")
-    old_control = source_cfg.env.control
-    if control is not None and not action_map.is_identity(
-        *action_map.action_map_change(old_control, control)
-    ):
-        moved, moved_norm = action_map.remap_policy(params, normaliser, old_control, control)
-        params = _match_tree(params, moved, "params", str(source))
-        normaliser = normaliser._replace(
-            mean=_match_tree(normaliser.mean, moved_norm.mean, "normaliser.mean", str(source)),
-            var=_match_tree(normaliser.var, moved_norm.var, "normaliser.var", str(source)),
+    if control is not None:
+        moved, moved_norm = action_map.remap_policy(
+            params, normaliser, source_cfg.env.control, control
         )
-        carried += (REMAPPED,)
+        if moved is not params:  # the source's action map differs from this run's
+            params = _match_tree(params, moved, "params", str(source))
+            normaliser = normaliser._replace(
+                mean=_match_tree(normaliser.mean, moved_norm.mean, "normaliser.mean", str(source)),
+                var=_match_tree(normaliser.var, moved_norm.var, "normaliser.var", str(source)),
+            )
+            carried += (REMAPPED,)
     state = state._replace(params=params, normaliser=normaliser)
     if optimizer:
         state, more = _warm_optimizer(state, directory, step, str(source), ppo_cfg)
