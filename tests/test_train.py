@@ -61,6 +61,21 @@ def test_end_to_end_finite_losses_falling_estimator_loss(fake_trainer, tmp_path)
     assert any((run_dir / "tb").iterdir())
 
 
+def test_ppo_learns_the_fake_memory_task_beyond_what_no_memory_allows(fake_trainer, tmp_path):
+    """The whole learner learns: the fake reward's tracking term -(a_0 - c)^2 needs the episode's
+    c, visible in depth only for 3 steps of an episode of 6-12 (fixtures_train). Without memory
+    the best policy scores -Var(c) = -1/3 on the 2/3 of steps that no longer show c: about -0.22
+    at zero noise. Measured (seeds 0 / 1 / 2): about -1.0 at the start, -0.11 / -0.15 / -0.11
+    over iterations 51-60; with the fake estimator made memoryless (its state = the current
+    encoding), -0.31."""
+    cfg = fake_train_config(
+        tmp_path / "learn", **{"run.iterations": 60, "run.checkpoint_every": 60}
+    )
+    track = [r["env/reward/track"] for r in read_metrics(train(cfg, trainer=fake_trainer))]
+    assert np.mean(track[:3]) < -0.6, track[:3]
+    assert np.mean(track[-10:]) > -0.2, track[-10:]
+
+
 def test_resume_continues_exactly(fake_trainer, tmp_path):
     straight = train(fake_train_config(tmp_path / "a"), trainer=fake_trainer)
     split = fake_train_config(tmp_path / "b")
