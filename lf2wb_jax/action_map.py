@@ -31,6 +31,11 @@ def action_map_change(old: ControlConfig, new: ControlConfig) -> tuple[np.ndarra
     return s_old / s_new, (q0_old - q0_new) / s_new
 
 
+def output_layer(mlp: dict[str, Any]) -> str:
+    """The name of an actor MLP's output layer: the Dense_<i> with the largest i."""
+    return max(mlp, key=lambda name: int(name.rsplit("_", 1)[1]))
+
+
 def _is_identity(k: np.ndarray, c: np.ndarray) -> bool:
     """Whether (k, c) leaves every action as it is."""
     return bool(np.all(k == 1.0) and np.all(c == 0.0))
@@ -48,7 +53,7 @@ def remap_policy(
     if _is_identity(k, c):
         return params, normaliser
     actor = params["actor_critic"]["actor"]["params"]
-    out_name = max(actor["mlp"], key=lambda name: int(name.rsplit("_", 1)[1]))  # the last Dense
+    out_name = output_layer(actor["mlp"])
     out = actor["mlp"][out_name]
     kernel, bias = np.asarray(out["kernel"]), np.asarray(out["bias"])
     new_out = {

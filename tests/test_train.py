@@ -276,7 +276,7 @@ def test_real_tiny_trainer_runs_and_loads(tiny_trainer, tmp_path):
     for a, b in zip(got, ref, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6)
     out = moved.params["actor_critic"]["actor"]["params"]["mlp"]
-    last = max(out, key=lambda n: int(n.split("_")[1]))  # the output layer, Dense_<depth>
+    last = action_map.output_layer(out)
     bias = np.asarray(out[last]["bias"])
     trained_bias = np.asarray(policy.params["actor_critic"]["actor"]["params"]["mlp"][last]["bias"])
     np.testing.assert_allclose(bias - trained_bias, [0, 0, 0] * 2 + [0, 0.4, 0] * 2, atol=1e-6)
