@@ -77,6 +77,15 @@ class PPOConfig:
     # the actor's rate undoes: measured, they alone gave KL 0.039 per update and the "policy"
     # rule cut the rate to lr_min within one update; docs/training.md, session 7). Both logged.
     schedule_kl: Literal["policy", "actor"] = "actor"
+    # What the actor reads during the update: "rollout", the estimator outputs the rollout
+    # computed (stored in the window), with the replayed estimator's gradient passed straight
+    # through (forward: the rollout's value; backward: d/d(replay)); or "replay", the outputs of
+    # the estimator being trained (the original form). Under "replay" the importance ratio holds
+    # the estimator's own fixed-rate steps: measured, they alone gave KL 0.039 and clipped 26% of
+    # the samples per update (zero gradient there) with the actor frozen (docs/training.md,
+    # session 7), and any rollout/replay mismatch (TF32 on a GPU) sits in the ratio too. Under
+    # "rollout" the ratio is the actor's own change, exactly 1 at the rollout's parameters.
+    actor_input: Literal["rollout", "replay"] = "rollout"
     lr_min: float = 1e-5
     lr_max: float = 1e-2
     max_grad_norm: float = 1.0  # clipped per part (estimator, actor-critic), not jointly
@@ -133,6 +142,10 @@ class PPOConfig:
             raise ValueError(f"ppo.max_grad_norm must be > 0, got {self.max_grad_norm!r}")
         if not self.obs_clip > 0.0:
             raise ValueError(f"ppo.obs_clip must be > 0, got {self.obs_clip!r}")
+        if self.actor_input not in ("rollout", "replay"):
+            raise ValueError(
+                f"ppo.actor_input must be 'rollout' or 'replay', got {self.actor_input!r}"
+            )
         if self.schedule_kl not in ("policy", "actor"):
             raise ValueError(
                 f"ppo.schedule_kl must be 'policy' or 'actor', got {self.schedule_kl!r}"
@@ -595,7 +608,7 @@ def minibatch_loss(
     nobs = apply_normaliser(normaliser, _as_f32_depth(batch.obs), cfg)
     start = jax.lax.stop_gradient(batch.est_start)  # truncated BPTT: nothing flows to window w-1
     _, est_out = nets.estimator.sequence(params["estimator"], start, deployable(nobs), batch.reset)
-    policy_in = est_out if cfg.policy_grad_into_estimator else jax.lax.stop_gradient(est_out)
+    policy_in = actor_input(est_out, batch.rollout_est, cfg)
     mean, log_std, value = policy_values(nets, params, policy_in, nobs)
     log_prob = gaussian_log_prob(batch.action, mean, log_std)
     terms = ppo_loss_terms(
@@ -635,7 +648,35 @@ def minibatch_loss(
     }
     if batch.rollout_est is not None:
         aux["ppo/kl_actor"] = actor_kl(params, nets, nobs, batch)
+        # The whole policy's drift, the estimator's steps included, whichever input trains.
+        aux["ppo/kl_replay"] = replay_kl(params, nets, nobs, batch, est_out)
     return total, aux
+
+
+def actor_input(est_out: Any, rollout_est: Any, cfg: PPOConfig) -> Any:
+    """The estimator outputs (map, base_vel) [Bm, K, ...] the actor and its loss see (`actor_input`).
+
+    "rollout": forward value = the rollout's stored outputs, gradient = the replay's (straight
+    through), so the ratio is the actor's own; "replay": the replayed outputs. Without
+    `policy_grad_into_estimator` no PPO gradient reaches the estimator either way.
+    """
+    sg = jax.lax.stop_gradient
+    if cfg.actor_input == "replay" or rollout_est is None:
+        return est_out if cfg.policy_grad_into_estimator else sg(est_out)
+    stored = type(est_out)(*rollout_est)
+    if not cfg.policy_grad_into_estimator:
+        return sg(stored)
+    return jax.tree.map(lambda r, e: sg(r) + (e - sg(e)), stored, est_out)
+
+
+def replay_kl(params: Any, nets: Networks, nobs: dict, batch: Batch, est_out: Any) -> jax.Array:
+    """Mean KL(rollout || policy) [] with the actor fed the replayed estimator's outputs; no grad."""
+    sg = jax.lax.stop_gradient
+    mean, log_std = nets.actor_critic.actor(
+        sg(params["actor_critic"]), sg(est_out.map), sg(est_out.base_vel), nobs["proprio"]
+    )
+    log_std = jnp.broadcast_to(log_std, mean.shape)
+    return jnp.mean(gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std))
 
 
 def actor_kl(params: Any, nets: Networks, nobs: dict, batch: Batch) -> jax.Array:
@@ -783,8 +824,12 @@ def optimise_window(
     # fraction measure how far the replay (chunkwise `sequence`, other batch shapes, TF32 on a
     # GPU) is from the rollout (`step`): 0 on a CPU. A floor here, not the update, is what would
     # hold the adaptive learning rate down (session 5's 4096-env arm sat at lr_min, KL 0.011-0.082).
+    # Under actor_input="rollout" the ratio never sees the replay (exactly 0 here); the replay's
+    # mismatch is then `kl_replay_first_minibatch`.
     metrics["ppo/kl_first_minibatch"] = aux["ppo/kl"][0]
     metrics["ppo/clip_fraction_first_minibatch"] = aux["ppo/clip_fraction"][0]
+    if "ppo/kl_replay" in aux:
+        metrics["ppo/kl_replay_first_minibatch"] = aux["ppo/kl_replay"][0]
     # Fresh statistics only after the update: rollout and replay both used the same ones.
     normaliser = state.normaliser
     if cfg.normalize_observations:

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.flatten_util import ravel_pytree
 
 from lf2wb_jax import normalizer as nz
 from lf2wb_jax import ppo
@@ -347,9 +348,11 @@ def test_no_gradient_flows_into_the_previous_window(two_windows, replay):
 
 
 def test_replay_reproduces_rollout_policy_exactly(replay):
-    """At the rollout's own parameters the `sequence` replay gives ratio 1 and KL 0 everywhere."""
+    """At the rollout's own parameters the `sequence` replay gives ratio 1 and KL 0 everywhere:
+    the policy fed the replayed estimator (`kl_replay`) as well as the one that trains."""
     _, aux, _ = replay
     np.testing.assert_allclose(aux["ppo/kl"], 0.0, atol=1e-6)
+    np.testing.assert_allclose(aux["ppo/kl_replay"], 0.0, atol=1e-6)
     np.testing.assert_allclose(aux["ppo/clip_fraction"], 0.0)
 
 
@@ -364,19 +367,64 @@ def _nudged(params, part, scale, seed):
     return dict(params, **{part: jax.tree.unflatten(treedef, moved)})
 
 
-def test_actor_kl_leaves_out_the_estimators_steps(two_windows, replay):
+@pytest.mark.parametrize("actor_input", ["replay", "rollout"])
+def test_actor_kl_leaves_out_the_estimators_steps(two_windows, replay, actor_input):
     """The actor-only KL replays the actor on the rollout's stored estimator outputs: an estimator
-    change moves the policy's KL but not the actor's; an actor change moves both equally."""
+    change moves the replayed policy's KL but not the actor's; an actor change moves all equally.
+    The KL that trains (`ppo/kl`, the ratio's) follows `actor_input`: the replayed policy's under
+    "replay", the actor's alone under "rollout"."""
+    import dataclasses
+
     cfg, nets, _, state1, _, _ = two_windows
+    cfg = dataclasses.replace(cfg, actor_input=actor_input)
     batch, aux, _ = replay
     np.testing.assert_allclose(aux["ppo/kl_actor"], 0.0, atol=1e-6)
     loss = jax.jit(lambda p: ppo.minibatch_loss(p, cfg, nets, state1.normaliser, batch)[1])
     est_moved = loss(_nudged(state1.params, "estimator", 0.3, 1))
-    assert float(est_moved["ppo/kl"]) > 1e-4
+    assert float(est_moved["ppo/kl_replay"]) > 1e-4
     np.testing.assert_allclose(est_moved["ppo/kl_actor"], 0.0, atol=1e-7)
+    trained = est_moved["ppo/kl_replay"] if actor_input == "replay" else est_moved["ppo/kl_actor"]
+    np.testing.assert_allclose(est_moved["ppo/kl"], trained, rtol=1e-5, atol=1e-7)
+    if actor_input == "rollout":
+        np.testing.assert_array_equal(est_moved["ppo/clip_fraction"], 0.0)
     actor_moved = loss(_nudged(state1.params, "actor_critic", 0.1, 2))
     assert float(actor_moved["ppo/kl_actor"]) > 1e-4
     np.testing.assert_allclose(actor_moved["ppo/kl_actor"], actor_moved["ppo/kl"], rtol=1e-5)
+    np.testing.assert_allclose(actor_moved["ppo/kl_replay"], actor_moved["ppo/kl"], rtol=1e-5)
+
+
+def test_rollout_actor_input_passes_the_policy_gradient_to_the_estimator(two_windows, replay):
+    """At the rollout's parameters the straight-through input gives the replay form's gradients
+    (value and gradient both), and with `policy_grad_into_estimator` off only the estimator's own
+    loss reaches it."""
+    import dataclasses
+
+    cfg, nets, _, state1, _, _ = two_windows
+    batch, _, _ = replay
+    grads = {}
+    for name, kw in {
+        "replay": dict(actor_input="replay"),
+        "rollout": dict(actor_input="rollout"),
+        "rollout_no_pg": dict(actor_input="rollout", policy_grad_into_estimator=False),
+        "est_only": dict(actor_input="rollout", policy_grad_into_estimator=False),
+    }.items():
+        run = dataclasses.replace(cfg, **kw)
+        if name == "est_only":  # the estimator's own loss alone
+            fn = lambda p, run=run: ppo.minibatch_loss(p, run, nets, state1.normaliser, batch)[1][
+                "loss/estimator"
+            ]
+        else:
+            fn = lambda p, run=run: ppo.minibatch_loss(p, run, nets, state1.normaliser, batch)[0]
+        grads[name] = jax.jit(jax.grad(fn))(state1.params)
+    flat = {k: ravel_pytree(g["estimator"])[0] for k, g in grads.items()}
+    np.testing.assert_allclose(flat["rollout"], flat["replay"], rtol=1e-4, atol=1e-7)
+    ac = {k: ravel_pytree(g["actor_critic"])[0] for k, g in grads.items()}
+    np.testing.assert_allclose(ac["rollout"], ac["replay"], rtol=1e-4, atol=1e-7)
+    # The policy's share is there (not vacuous) and is what switching it off removes.
+    assert float(jnp.linalg.norm(flat["rollout"] - flat["rollout_no_pg"])) > 1e-6
+    np.testing.assert_allclose(
+        flat["rollout_no_pg"], cfg.est_coef * flat["est_only"], rtol=1e-5, atol=1e-8
+    )
 
 
 def test_schedule_kl_actor_ignores_the_estimator_drift(two_windows):
@@ -385,8 +433,13 @@ def test_schedule_kl_actor_ignores_the_estimator_drift(two_windows):
     import dataclasses
 
     cfg, nets, _, state1, _, w2 = two_windows
-    base = dataclasses.replace(
-        cfg, learning_rate=1e-6, lr_min=1e-7, estimator_learning_rate=0.3, desired_kl=1e-3
+    base = dataclasses.replace(  # "replay": the estimator's steps reach the ratio's KL
+        cfg,
+        learning_rate=1e-6,
+        lr_min=1e-7,
+        estimator_learning_rate=0.3,
+        desired_kl=1e-3,
+        actor_input="replay",
     )
     last_value = jnp.zeros(w2.reward.shape[1])
     state = state1._replace(learning_rate=jnp.asarray(1e-6, jnp.float32))
