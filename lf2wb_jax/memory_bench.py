@@ -64,7 +64,7 @@ RECALL_SUMMARY_EDGES = (0, 1, 2, 4, 8, 16, 32, 64, 128)
 # BenchConfig fields that change how the estimators are trained (the key of a saved estimator).
 _EVAL_ONLY_FIELDS = (
     "backbones", "protocols", "p5_backward_s", "deltas", "eval_lanes", "render_batch", "pauses",
-    "pause_protocol", "recall_bin_m",
+    "pause_protocol", "recall_bin_m", "zeroed_reference",
 )  # fmt: skip
 
 
@@ -96,6 +96,10 @@ class BenchConfig:
     pauses: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0)  # s standing before the backward phase
     pause_protocol: str = "P1"  # the protocol the pauses are inserted into
     recall_bin_m: float = 0.5  # width of the recall curve's distance bins (m)
+    # Also evaluate every P1-P5 cell with the estimator state zeroed at the switch to walking
+    # backward: the same walk with no memory of the forward phase, the reference that says how
+    # much of each backbone's backward accuracy its memory gives.
+    zeroed_reference: bool = True
     seed: int = 0
     terrain: terrain_lib.TerrainConfig = dataclasses.field(
         default_factory=terrain_lib.TerrainConfig
@@ -679,9 +683,10 @@ def make_eval_window(est: Any) -> Callable:
 def make_evaluator(
     trained: Trained, window: int, every: int, map_target_clip: float | None = None
 ) -> Callable[[scripted.Episode, int | None], np.ndarray]:
-    """A function (stacked episodes [N, T, ...], length L <= T) -> per-row map MSE [S, N, L, H_m]
-    (m^2, mean over the W_m cells of each map row, every seed's estimator), against the map
-    clipped to +-map_target_clip m (None: the raw map).
+    """A function (stacked episodes [N, T, ...], length L <= T, zero_at) -> per-row map MSE
+    [S, N, L, H_m] (m^2, mean over the W_m cells of each map row, every seed's estimator), against
+    the map clipped to +-map_target_clip m (None: the raw map); `zero_at` (a step, or None)
+    zeroes the estimator state before that step, as an episode start does.
 
     The estimator runs in windows of K with the state carried between them (no gradients), which
     equals step-by-step inference; its compilation depends only on (S, N, K), so every protocol
@@ -694,21 +699,28 @@ def make_evaluator(
     run_window = make_eval_window(est)
 
     @jax.jit
-    def gather(ep: scripted.Episode, t0: jax.Array, length: jax.Array) -> tuple:
+    def gather(ep: scripted.Episode, t0: jax.Array, length: jax.Array, zero_at: jax.Array) -> tuple:
         n = ep.proprio.shape[0]
         # Steps past the end repeat the last one; their outputs are dropped.
         steps = jnp.minimum(t0 + jnp.arange(window), length - 1)[None, :].repeat(n, 0)
         ids = jnp.arange(n)[:, None].repeat(window, 1)
         target = map_target(ep.map[ids, steps], map_target_clip)
-        return window_obs(ep, ids, steps, max_frames), steps == 0, target
+        # A reset flag zeroes the state before that step's input (the trainer's episode start).
+        resets = (steps == 0) | (steps == zero_at)
+        return window_obs(ep, ids, steps, max_frames), resets, target
 
-    def evaluate(ep: scripted.Episode, length: int | None = None) -> np.ndarray:
+    def evaluate(
+        ep: scripted.Episode, length: int | None = None, zero_at: int | None = None
+    ) -> np.ndarray:
         n, total = ep.proprio.shape[:2]
         length = total if length is None else length
+        if zero_at is not None and not 0 <= zero_at < length:
+            raise ValueError(f"evaluate: zero_at must be a step in [0, {length}), got {zero_at}")
+        at = jnp.int32(-1 if zero_at is None else zero_at)
         state = _stack([est.initial_state(n)] * n_seeds)
         out = []
         for t0 in range(0, length, window):
-            obs, resets, target = gather(ep, jnp.int32(t0), jnp.int32(length))
+            obs, resets, target = gather(ep, jnp.int32(t0), jnp.int32(length), at)
             state, rows = run_window(params, norm, state, obs, resets, target)
             out.append(np.asarray(rows))
         return np.concatenate(out, axis=2)[:, :, :length]
@@ -736,6 +748,16 @@ class CellResult:
     backward_start: int
     forward_steps: int
     rmse: np.ndarray
+    # The same walks with the state zeroed at backward_start (no memory of the forward phase),
+    # [S, N, T] like `rmse`; None where not evaluated (pause cells, zeroed_reference off).
+    zeroed_rmse: np.ndarray | None = None
+
+    @property
+    def seed_backward_rmse_zeroed(self) -> np.ndarray:
+        """Backward-phase map RMSE per seed [S] (m) with the memory zeroed at the switch."""
+        if self.zeroed_rmse is None:
+            raise ValueError(f"{self.backbone} {self.protocol.name}: no zeroed evaluation")
+        return np.array([P.pooled_rmse(r[:, self.backward_start :]) for r in self.zeroed_rmse])
 
     @property
     def seed_backward_rmse(self) -> np.ndarray:
@@ -926,10 +948,13 @@ def run_benchmark(
                 t2 = time.perf_counter()
                 t_recall += t2 - t1
                 backs = []
+                zeroed = with_recall and cfg.zeroed_reference
                 for tr, evaluate in zip(trained, evaluators, strict=True):
                     rows = evaluate(ep, sched.total_steps)
+                    z = evaluate(ep, sched.total_steps, sched.backward_start) if zeroed else None
                     out.append(CellResult(tr.kind, protocol, delta, sched.backward_start,
-                                          sched.forward_steps, step_rmse(rows)))  # fmt: skip
+                                          sched.forward_steps, step_rmse(rows),
+                                          None if z is None else step_rmse(z)))  # fmt: skip
                     backs.append(rows[:, :, sched.backward_start :])
                 t3 = time.perf_counter()
                 t_eval += t3 - t2
@@ -979,6 +1004,37 @@ def results_table(
                 bold = c.backward_rmse == best and len(backbones) > 1
                 row.append(f"**{text}**" if bold else text)
         lines.append("| " + " | ".join([b, *row]) + " |")
+    return "\n".join(lines)
+
+
+def zeroed_table(
+    cells: Sequence[CellResult], protocols: Sequence[P.Protocol], backbones: Sequence[str]
+) -> str:
+    """Markdown: per backbone and protocol (every delta's lanes pooled), the backward RMSE with
+    the memory kept / zeroed at the switch (m, mean over seeds) and the share of the zeroed error
+    that the memory removes, 1 - kept / zeroed (per seed, then averaged)."""
+    head = ["Backbone"] + [p.name for p in protocols] + ["all"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def pooled(group: Sequence[CellResult], zeroed: bool) -> np.ndarray:
+        """Backward RMSE per seed [S] (m) over every lane of the group's cells."""
+        backs = [(c.zeroed_rmse if zeroed else c.rmse)[:, :, c.backward_start :] for c in group]
+        return np.array(
+            [
+                P.pooled_rmse(np.concatenate([b[s].ravel() for b in backs]))
+                for s in range(len(backs[0]))
+            ]
+        )
+
+    for b in backbones:
+        row = [b]
+        groups = [[c for c in cells if c.backbone == b and c.protocol.name == p.name]
+                  for p in protocols]  # fmt: skip
+        for group in [*groups, [c for g in groups for c in g]]:
+            kept, zero = pooled(group, False), pooled(group, True)
+            share = float(np.mean(1.0 - kept / zero))
+            row.append(f"{kept.mean():.3f} / {zero.mean():.3f} ({100 * share:+.0f}%)")
+        lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
@@ -1138,6 +1194,15 @@ def write_outputs(
         for t in trained
     )
     pause_label = pause_cells[-1].protocol.label if pause_cells else "-"
+    zeroed_section = ""
+    if cells and all(c.zeroed_rmse is not None for c in cells):
+        zeroed_section = (
+            "## What the memory is worth\n\nBackward-phase map RMSE with the estimator state kept "
+            "/ zeroed at the switch to walking backward (the same walks; zeroed, the estimator "
+            "knows only what it sees from then on), every δ pooled; in brackets the share of the "
+            "zeroed error the memory removes.\n\n"
+            f"{zeroed_table(cells, protocols, cfg.backbones)}\n\n"
+        )
     md = (
         f"# Terrain-memory benchmark ({size})\n\n"
         f"Device: {device}. Backward-phase map RMSE (m, lower is better; best mean per column in "
@@ -1150,6 +1215,7 @@ def write_outputs(
         f"phases of {cfg.pause_protocol} (e.g. {pause_label}), pooled over δ = "
         f"{', '.join(f'{d:g}' for d in deltas)}; in brackets the change from the first pause.\n\n"
         f"{pause_table(pause_cells, cfg.backbones)}\n\n"
+        f"{zeroed_section}"
         f"## Recall against distance\n\nBackward-phase RMSE of map rows whose ground was last in "
         f"the camera's view the given metres of walking ago (camera footprint {recall.near:.2f}-"
         f"{recall.far:.2f} m ahead of the base on flat ground; 0 m = in view now), all protocols "
@@ -1237,13 +1303,20 @@ def _write_cells_csv(path: Path, cells: Sequence[CellResult], device: str) -> No
         w = csv.writer(f)
         w.writerow(["backbone", "protocol", "forward_s", "pause_s", "backward_s", "delta",
                     "backward_rmse_m", "backward_rmse_std_m", "backward_rmse_seeds_m",
-                    "forward_rmse_m", "seeds", "lanes", "device"])  # fmt: skip
+                    "forward_rmse_m", "seeds", "lanes", "backward_rmse_zeroed_seeds_m",
+                    "device"])  # fmt: skip
         for c in cells:
             p = c.protocol
+            zeroed = (
+                ""
+                if c.zeroed_rmse is None
+                else ";".join(f"{v:.6f}" for v in c.seed_backward_rmse_zeroed)
+            )
             w.writerow([c.backbone, p.name, p.forward_s, p.pause_s, p.backward_s, c.delta,
                         f"{c.backward_rmse:.6f}", f"{c.backward_rmse_std:.6f}",
                         ";".join(f"{v:.6f}" for v in c.seed_backward_rmse),
-                        f"{c.forward_rmse:.6f}", c.rmse.shape[0], c.rmse.shape[1], device])  # fmt: skip
+                        f"{c.forward_rmse:.6f}", c.rmse.shape[0], c.rmse.shape[1], zeroed,
+                        device])  # fmt: skip
 
 
 def _floats(text: str, what: str) -> tuple[float, ...]:

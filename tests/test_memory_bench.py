@@ -249,6 +249,33 @@ def test_windowed_evaluation_equals_one_long_window(scripted_steps):
     )
 
 
+def test_zeroed_evaluation_forgets_exactly_at_the_switch(scripted_steps):
+    """`zero_at` (the memory-zeroed reference): before the step, the normal evaluation; from it
+    on, the estimator run on the remaining steps alone from a fresh state; and not vacuous (the
+    state carried across the switch changes the outputs)."""
+    import jax
+
+    from lf2wb_jax import memory_bench as mb
+
+    ep = jax.tree.map(lambda x: jnp.asarray(x)[None], scripted_steps.episode)
+    trained = _untrained(ep, seeds=(0, 1))
+    T = ep.proprio.shape[1]
+    at = 40  # inside a 7-step window (35-41), so the reset is mid-window
+    evaluate = mb.make_evaluator(trained, 7, scripted_steps.cfg.camera.update_every)
+    normal, zeroed = evaluate(ep, T), evaluate(ep, T, at)
+    np.testing.assert_array_equal(zeroed[:, :, :at], normal[:, :, :at])
+    assert float(np.max(np.abs(zeroed[:, :, at:] - normal[:, :, at:]))) > 1e-6
+    p1 = jax.tree.map(lambda x: x[1], trained.params)
+    steps = jnp.arange(at, T)[None]
+    obs = mb._normalised(trained.normaliser, mb.window_obs(ep, jnp.zeros_like(steps), steps))
+    resets = jnp.zeros(steps.shape, bool).at[:, 0].set(True)
+    _, out = trained.estimator.sequence(p1, trained.estimator.initial_state(1), obs, resets)
+    ref = np.mean((np.asarray(out.map) - np.asarray(ep.map[:, at:])) ** 2, axis=-1)
+    np.testing.assert_allclose(zeroed[1, :, at:], ref, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="zero_at"):
+        evaluate(ep, T, T)
+
+
 def _episodes_pair(scripted_steps):
     """The fixture's episode and a second one (reversed in time), stacked [2, T, ...]."""
     import jax
@@ -321,8 +348,13 @@ def test_memory_bench_tiny_end_to_end_writes_its_files(tmp_path):
     assert [r["backward_rmse_seeds_m"] for r in pause[:2]] == [
         r["backward_rmse_seeds_m"] for r in rows[:2]
     ]
+    for r in rows:  # the memory-zeroed reference of every P1-P5 cell, one value per seed
+        zeroed = [float(v) for v in r["backward_rmse_zeroed_seeds_m"].split(";")]
+        assert len(zeroed) == 2 and all(np.isfinite(zeroed))
+    assert all(r["backward_rmse_zeroed_seeds_m"] == "" for r in pause)
     md = paths["markdown"].read_text()
     assert "| deltanet |" in md and "P2 δ=0.8" in md and "pause 0.5 s" in md
+    assert "## What the memory is worth" in md
     traces = np.load(paths["traces"])
     assert traces["deltanet/P2/0.8"].shape == (150,)
     assert traces["deltanet/P1_pause5/0.2/seeds"].shape == (2, 125)
