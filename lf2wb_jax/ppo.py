@@ -81,9 +81,10 @@ class PPOConfig:
     # computed (stored in the window), with the replayed estimator's gradient passed straight
     # through (forward: the rollout's value; backward: d/d(replay)); or "replay", the outputs of
     # the estimator being trained (the original form). Under "replay" the importance ratio holds
-    # the estimator's own fixed-rate steps: measured, they alone gave KL 0.039 and clipped 26% of
-    # the samples per update (zero gradient there) with the actor frozen (docs/training.md,
-    # session 7), and any rollout/replay mismatch (TF32 on a GPU) sits in the ratio too. Under
+    # the estimator's own fixed-rate steps: measured, they alone gave KL 0.04-0.8 and clipped
+    # 24-26% of the samples per update (zero gradient there) with the actor frozen
+    # (docs/training.md, sessions 7, 8, 10), and any rollout/replay mismatch (TF32 on a GPU) sits
+    # in the ratio too. Under
     # "rollout" the ratio is the actor's own change, exactly 1 at the rollout's parameters.
     actor_input: Literal["rollout", "replay"] = "rollout"
     lr_min: float = 1e-5
