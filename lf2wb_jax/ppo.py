@@ -84,8 +84,8 @@ class PPOConfig:
     # the estimator's own fixed-rate steps: measured, they alone gave KL 0.04-0.8 and clipped
     # 24-26% of the samples per update (zero gradient there) with the actor frozen
     # (docs/training.md, sessions 7, 8, 10), and any rollout/replay mismatch (TF32 on a GPU) sits
-    # in the ratio too. Under
-    # "rollout" the ratio is the actor's own change, exactly 1 at the rollout's parameters.
+    # in the ratio too. Under "rollout" the ratio is the actor's own change, exactly 1 at the
+    # rollout's parameters.
     actor_input: Literal["rollout", "replay"] = "rollout"
     lr_min: float = 1e-5
     lr_max: float = 1e-2
