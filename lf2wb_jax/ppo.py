@@ -648,9 +648,15 @@ def minibatch_loss(
         "ppo/clip_fraction": terms.clip_fraction,
     }
     if batch.rollout_est is not None:
-        aux["ppo/kl_actor"] = actor_kl(params, nets, nobs, batch)
+        # Under "rollout" the ratio's KL already is the actor's own: no second actor pass.
+        rollout = cfg.actor_input == "rollout"
+        aux["ppo/kl_actor"] = kl if rollout else frozen_actor_kl(params, nets, nobs, batch)
         # The whole policy's drift, the estimator's steps included, whichever input trains.
-        aux["ppo/kl_replay"] = replay_kl(params, nets, nobs, batch, est_out)
+        aux["ppo/kl_replay"] = (
+            frozen_actor_kl(params, nets, nobs, batch, (est_out.map, est_out.base_vel))
+            if rollout
+            else kl
+        )
     return total, aux
 
 
@@ -670,23 +676,17 @@ def actor_input(est_out: Any, rollout_est: Any, cfg: PPOConfig) -> Any:
     return jax.tree.map(lambda r, e: sg(r) + (e - sg(e)), stored, est_out)
 
 
-def replay_kl(params: Any, nets: Networks, nobs: dict, batch: Batch, est_out: Any) -> jax.Array:
-    """Mean KL(rollout || policy) [] with the actor fed the replayed estimator's outputs; no grad."""
-    sg = jax.lax.stop_gradient
-    mean, log_std = nets.actor_critic.actor(
-        sg(params["actor_critic"]), sg(est_out.map), sg(est_out.base_vel), nobs["proprio"]
-    )
-    log_std = jnp.broadcast_to(log_std, mean.shape)
-    return jnp.mean(gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std))
+def frozen_actor_kl(
+    params: Any, nets: Networks, nobs: dict, batch: Batch, est: Any = None
+) -> jax.Array:
+    """Mean KL(rollout || actor) [] with the actor fed estimator outputs `est` (map, base_vel)
+    [Bm, K, ...]; no gradient flows from it.
 
-
-def actor_kl(params: Any, nets: Networks, nobs: dict, batch: Batch) -> jax.Array:
-    """Mean KL(rollout || actor) [] with the actor fed the rollout's stored estimator outputs.
-
-    What the actor's own parameters changed, without the estimator's steps (which move the
-    policy through the latent whatever the actor's rate); no gradient flows from it.
+    `est` None: the rollout's stored outputs, so the KL is what the actor's own parameters
+    changed, without the estimator's steps (which move the policy through the latent whatever
+    the actor's rate); the replayed outputs give the whole policy's drift.
     """
-    est_map, est_vel = jax.lax.stop_gradient(batch.rollout_est)
+    est_map, est_vel = jax.lax.stop_gradient(batch.rollout_est if est is None else est)
     mean, log_std = nets.actor_critic.actor(
         jax.lax.stop_gradient(params["actor_critic"]), est_map, est_vel, nobs["proprio"]
     )
