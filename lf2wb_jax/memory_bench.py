@@ -755,14 +755,12 @@ class CellResult:
     @property
     def seed_backward_rmse_zeroed(self) -> np.ndarray:
         """Backward-phase map RMSE per seed [S] (m) with the memory zeroed at the switch."""
-        if self.zeroed_rmse is None:
-            raise ValueError(f"{self.backbone} {self.protocol.name}: no zeroed evaluation")
-        return np.array([P.pooled_rmse(r[:, self.backward_start :]) for r in self.zeroed_rmse])
+        return pooled_backward_rmse([self], zeroed=True)
 
     @property
     def seed_backward_rmse(self) -> np.ndarray:
         """Map RMSE pooled over the backward phase of every lane, per seed [S] (m)."""
-        return np.array([P.pooled_rmse(r[:, self.backward_start :]) for r in self.rmse])
+        return pooled_backward_rmse([self])
 
     @property
     def backward_rmse(self) -> float:
@@ -779,6 +777,23 @@ class CellResult:
     def forward_rmse(self) -> float:
         """Mean over seeds of the map RMSE pooled over the forward phase of every lane (m)."""
         return float(np.mean([P.pooled_rmse(r[:, : self.forward_steps]) for r in self.rmse]))
+
+
+def pooled_backward_rmse(cells: Sequence[CellResult], zeroed: bool = False) -> np.ndarray:
+    """Map RMSE per seed [S] (m) pooled over the backward phase of every lane of `cells` (their
+    `zeroed_rmse` traces where `zeroed`); the cells may differ in length."""
+    traces = []
+    for c in cells:
+        t = c.zeroed_rmse if zeroed else c.rmse
+        if t is None:
+            raise ValueError(f"{c.backbone} {c.protocol.name}: no zeroed evaluation")
+        traces.append(t[:, :, c.backward_start :])
+    return np.array(
+        [
+            P.pooled_rmse(np.concatenate([t[s].ravel() for t in traces]))
+            for s in range(len(traces[0]))
+        ]
+    )
 
 
 class Recall(NamedTuple):
@@ -1016,22 +1031,12 @@ def zeroed_table(
     head = ["Backbone"] + [p.name for p in protocols] + ["all"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
 
-    def pooled(group: Sequence[CellResult], zeroed: bool) -> np.ndarray:
-        """Backward RMSE per seed [S] (m) over every lane of the group's cells."""
-        backs = [(c.zeroed_rmse if zeroed else c.rmse)[:, :, c.backward_start :] for c in group]
-        return np.array(
-            [
-                P.pooled_rmse(np.concatenate([b[s].ravel() for b in backs]))
-                for s in range(len(backs[0]))
-            ]
-        )
-
     for b in backbones:
         row = [b]
         groups = [[c for c in cells if c.backbone == b and c.protocol.name == p.name]
                   for p in protocols]  # fmt: skip
         for group in [*groups, [c for g in groups for c in g]]:
-            kept, zero = pooled(group, False), pooled(group, True)
+            kept, zero = pooled_backward_rmse(group), pooled_backward_rmse(group, zeroed=True)
             share = float(np.mean(1.0 - kept / zero))
             row.append(f"{kept.mean():.3f} / {zero.mean():.3f} ({100 * share:+.0f}%)")
         lines.append("| " + " | ".join(row) + " |")
@@ -1047,13 +1052,7 @@ def pause_summary(
     for b in backbones:
         for name in dict.fromkeys(c.protocol.name for c in pause_cells):
             group = [c for c in pause_cells if c.backbone == b and c.protocol.name == name]
-            seeds = group[0].rmse.shape[0]
-            out[(b, name)] = np.array(
-                [
-                    P.pooled_rmse(np.concatenate([c.rmse[s][:, c.backward_start :] for c in group]))
-                    for s in range(seeds)
-                ]
-            )
+            out[(b, name)] = pooled_backward_rmse(group)
     return out
 
 
