@@ -945,6 +945,7 @@ def run_benchmark(
     def run_cells(group: Sequence[P.Protocol], with_recall: bool) -> list[CellResult]:
         nonlocal t_render, t_eval, t_recall
         out: list[CellResult] = []
+        zeroed = with_recall and cfg.zeroed_reference  # the P1-P5 cells only, not the pauses
         for protocol in group:
             sched = protocol.schedule(dt)
             for delta in P.parse_deltas(cfg.deltas):
@@ -963,7 +964,6 @@ def run_benchmark(
                 t2 = time.perf_counter()
                 t_recall += t2 - t1
                 backs = []
-                zeroed = with_recall and cfg.zeroed_reference
                 for tr, evaluate in zip(trained, evaluators, strict=True):
                     rows = evaluate(ep, sched.total_steps)
                     z = evaluate(ep, sched.total_steps, sched.backward_start) if zeroed else None
