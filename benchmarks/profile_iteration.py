@@ -51,6 +51,7 @@ from lf2wb_jax import ppo  # noqa: E402
 from lf2wb_jax.config import TrainConfig, default_preset, make_config  # noqa: E402
 from lf2wb_jax.jax_setup import enable_compilation_cache  # noqa: E402
 from lf2wb_jax.train import FAST_COMPILE_OPTIONS, build_trainer  # noqa: E402
+from networks.actor_critic import gaussian_log_prob, sample_action  # noqa: E402
 
 ESTIMATOR_BAR = 0.15  # issue 16: above this share a fused delta-rule kernel is worth its GPU time
 ENV_BAR = 0.85  # issue 16: full env steps/s >= 0.85 x bare MJX physics steps/s
@@ -267,10 +268,9 @@ def rollout_phases(
         mean, log_std, value = ppo.policy_values(
             nets, p, est_out, ppo.apply_normaliser(norm, o, pc)
         )
-        noise = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(keys)
-        action = mean + jnp.exp(log_std) * noise
+        action = jax.vmap(sample_action)(keys, mean, log_std)
         final_value = ppo.critic_value(nets, p, ppo.apply_normaliser(norm, final, pc))
-        return action, ppo.gaussian_log_prob(action, mean, log_std), value, final_value
+        return action, gaussian_log_prob(mean, log_std, action), value, final_value
 
     t: dict[str, Timing] = {}
     c, times, out = timer.run(

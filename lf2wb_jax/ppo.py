@@ -35,7 +35,13 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from lf2wb_jax import normalizer as nz
-from networks.actor_critic import critic_extras
+from networks.actor_critic import (
+    critic_extras,
+    gaussian_entropy,
+    gaussian_kl,
+    gaussian_log_prob,
+    sample_action,
+)
 from networks.estimator import squared_norm_loss
 
 ENV_AXIS = "envs"
@@ -43,7 +49,6 @@ DEPLOYABLE_KEYS = ("proprio", "depth", "depth_age")
 # A deduplicated window (see `frame_period`) also carries, per step, which stored frame it sees
 # and whether that frame is blank (networks/estimator.py's FRAME_INDEX / FRAME_BLANK).
 FRAME_KEYS = ("depth_frame_index", "depth_frame_blank")
-_LOG_2PI = float(jnp.log(2.0 * jnp.pi))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,31 +216,6 @@ def gae(
 
     _, advantages = jax.lax.scan(_back, jnp.zeros_like(last_value), (deltas, decay), reverse=True)
     return advantages, advantages + values
-
-
-def gaussian_log_prob(action: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
-    """Log density of a diagonal Gaussian, summed over the last (action) axis."""
-    z = (action - mean) * jnp.exp(-log_std)
-    return jnp.sum(-0.5 * jnp.square(z) - log_std - 0.5 * _LOG_2PI, axis=-1)
-
-
-def gaussian_entropy(log_std: jax.Array) -> jax.Array:
-    """Entropy of a diagonal Gaussian, summed over the last (action) axis."""
-    return jnp.sum(log_std + 0.5 * (1.0 + _LOG_2PI), axis=-1)
-
-
-def gaussian_kl(
-    mean_old: jax.Array, log_std_old: jax.Array, mean_new: jax.Array, log_std_new: jax.Array
-) -> jax.Array:
-    """KL(old || new) of diagonal Gaussians, summed over the last axis (rsl_rl's adaptive-KL term)."""
-    var_old, var_new = jnp.exp(2.0 * log_std_old), jnp.exp(2.0 * log_std_new)
-    return jnp.sum(
-        log_std_new
-        - log_std_old
-        + (var_old + jnp.square(mean_old - mean_new)) / (2.0 * var_new)
-        - 0.5,
-        axis=-1,
-    )
 
 
 class PPOLossTerms(NamedTuple):
@@ -484,9 +464,8 @@ def collect_window(
         mean, log_std, value = policy_values(nets, params, est_out, nobs)
         split = jax.vmap(jax.random.split)(keys)
         keys, sample_keys = split[:, 0], split[:, 1]
-        noise = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(sample_keys)
-        action = mean + jnp.exp(log_std) * noise
-        log_prob = gaussian_log_prob(action, mean, log_std)
+        action = jax.vmap(sample_action)(sample_keys, mean, log_std)
+        log_prob = gaussian_log_prob(mean, log_std, action)
         next_state = env.step(env_state, action)
         done = next_state.done.astype(jnp.float32)
         truncation = next_state.info["truncation"].astype(jnp.float32)
@@ -611,7 +590,7 @@ def minibatch_loss(
     _, est_out = nets.estimator.sequence(params["estimator"], start, deployable(nobs), batch.reset)
     policy_in = actor_input(est_out, batch.rollout_est, cfg)
     mean, log_std, value = policy_values(nets, params, policy_in, nobs)
-    log_prob = gaussian_log_prob(batch.action, mean, log_std)
+    log_prob = gaussian_log_prob(mean, log_std, batch.action)
     terms = ppo_loss_terms(
         log_prob,
         batch.log_prob,

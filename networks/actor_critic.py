@@ -188,3 +188,15 @@ def gaussian_entropy(log_std: Array) -> Array:
 def sample_action(rng: Array, mean: Array, log_std: Array) -> Array:
     """A draw from the policy: mean + std * eps, [.., A]."""
     return mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape, mean.dtype)
+
+
+def gaussian_kl(mean_old: Array, log_std_old: Array, mean_new: Array, log_std_new: Array) -> Array:
+    """KL(old || new) of two diagonal Gaussians (nats), summed over the action axis: [.., A] -> [..]."""
+    var_old, var_new = jnp.exp(2.0 * log_std_old), jnp.exp(2.0 * log_std_new)
+    return jnp.sum(
+        log_std_new
+        - log_std_old
+        + (var_old + jnp.square(mean_old - mean_new)) / (2.0 * var_new)
+        - 0.5,
+        axis=-1,
+    )

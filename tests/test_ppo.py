@@ -12,6 +12,7 @@ from jax.flatten_util import ravel_pytree
 
 from lf2wb_jax import normalizer as nz
 from lf2wb_jax import ppo
+from networks import actor_critic as ac_lib
 from tests.fixtures_train import fast_call
 
 # ----------------------------------------------------------------------------------------------
@@ -132,10 +133,12 @@ def test_gaussian_log_prob_entropy_kl_match_closed_forms():
     ent_ref = np.sum(0.5 * np.log(2 * np.pi * np.e * s**2))
     kl_ref = np.sum(np.log(s2 / s) + (s**2 + (mu - mu2) ** 2) / (2 * s2**2) - 0.5, axis=-1)
     f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
-    np.testing.assert_allclose(ppo.gaussian_log_prob(f32(a), f32(mu), f32(ls)), logp_ref, rtol=1e-5)
-    np.testing.assert_allclose(ppo.gaussian_entropy(f32(ls)), ent_ref, rtol=1e-5)
     np.testing.assert_allclose(
-        ppo.gaussian_kl(f32(mu), f32(ls), f32(mu2), f32(ls2)), kl_ref, rtol=1e-4, atol=1e-6
+        ac_lib.gaussian_log_prob(f32(mu), f32(ls), f32(a)), logp_ref, rtol=1e-5
+    )
+    np.testing.assert_allclose(ac_lib.gaussian_entropy(f32(ls)), ent_ref, rtol=1e-5)
+    np.testing.assert_allclose(
+        ac_lib.gaussian_kl(f32(mu), f32(ls), f32(mu2), f32(ls2)), kl_ref, rtol=1e-4, atol=1e-6
     )
 
 
