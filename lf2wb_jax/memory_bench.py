@@ -680,13 +680,31 @@ def make_eval_window(est: Any) -> Callable:
     return jax.jit(run_window)
 
 
+class Evaluator(NamedTuple):
+    """The estimator's map error on stacked episodes [N, T, ...] (see `make_evaluator`)."""
+
+    # (episodes, length L, zero_at) -> per-row map MSE [S, N, L, H_m]
+    run: Callable[..., np.ndarray]
+    # (episodes, length L, zero_at) -> (normal, zeroed) per-row map MSE, each [S, N, L, H_m]
+    with_zeroed: Callable[..., tuple[np.ndarray, np.ndarray]]
+
+    def __call__(
+        self, ep: scripted.Episode, length: int | None = None, zero_at: int | None = None
+    ) -> np.ndarray:
+        """Per-row map MSE [S, N, L, H_m] (m^2) of every seed's estimator; see `make_evaluator`."""
+        return self.run(ep, length, zero_at)
+
+
 def make_evaluator(
     trained: Trained, window: int, every: int, map_target_clip: float | None = None
-) -> Callable[[scripted.Episode, int | None], np.ndarray]:
-    """A function (stacked episodes [N, T, ...], length L <= T, zero_at) -> per-row map MSE
+) -> Evaluator:
+    """An `Evaluator`: (stacked episodes [N, T, ...], length L <= T, zero_at) -> per-row map MSE
     [S, N, L, H_m] (m^2, mean over the W_m cells of each map row, every seed's estimator), against
     the map clipped to +-map_target_clip m (None: the raw map); `zero_at` (a step, or None)
-    zeroes the estimator state before that step, as an episode start does.
+    zeroes the estimator state before that step, as an episode start does. `with_zeroed` returns
+    the normal run and the one zeroed at `zero_at` together: the zeroed run starts from the normal
+    run's state at the window holding `zero_at` (everything before is the same computation), which
+    saves a third (P1) to nearly half (P5) of a second full replay.
 
     The estimator runs in windows of K with the state carried between them (no gradients), which
     equals step-by-step inference; its compilation depends only on (S, N, K), so every protocol
@@ -709,23 +727,43 @@ def make_evaluator(
         resets = (steps == 0) | (steps == zero_at)
         return window_obs(ep, ids, steps, max_frames), resets, target
 
-    def evaluate(
-        ep: scripted.Episode, length: int | None = None, zero_at: int | None = None
-    ) -> np.ndarray:
+    def span(
+        ep: scripted.Episode, length: int, zero_at: int | None, t_from: int, t_to: int, state: Any
+    ) -> tuple[Any, list[np.ndarray]]:
+        """Windows starting at t_from, t_from + K, .. below t_to: (state after, their rows)."""
+        at = jnp.int32(-1 if zero_at is None else zero_at)
+        out = []
+        for t0 in range(t_from, t_to, window):
+            obs, resets, target = gather(ep, jnp.int32(t0), jnp.int32(length), at)
+            state, rows = run_window(params, norm, state, obs, resets, target)
+            out.append(np.asarray(rows))
+        return state, out
+
+    def checked(ep: scripted.Episode, length: int | None, zero_at: int | None) -> tuple:
         n, total = ep.proprio.shape[:2]
         length = total if length is None else length
         if zero_at is not None and not 0 <= zero_at < length:
             raise ValueError(f"evaluate: zero_at must be a step in [0, {length}), got {zero_at}")
-        at = jnp.int32(-1 if zero_at is None else zero_at)
-        state = _stack([est.initial_state(n)] * n_seeds)
-        out = []
-        for t0 in range(0, length, window):
-            obs, resets, target = gather(ep, jnp.int32(t0), jnp.int32(length), at)
-            state, rows = run_window(params, norm, state, obs, resets, target)
-            out.append(np.asarray(rows))
-        return np.concatenate(out, axis=2)[:, :, :length]
+        return length, _stack([est.initial_state(n)] * n_seeds)
 
-    return evaluate
+    def run(ep: scripted.Episode, length: int | None = None, zero_at: int | None = None):  # noqa: ANN202
+        length, state = checked(ep, length, zero_at)
+        _, rows = span(ep, length, zero_at, 0, length, state)
+        return np.concatenate(rows, axis=2)[:, :, :length]
+
+    def with_zeroed(ep: scripted.Episode, length: int | None, zero_at: int):  # noqa: ANN202
+        if zero_at is None:
+            raise ValueError("evaluate: with_zeroed needs zero_at, a step")
+        length, state = checked(ep, length, zero_at)
+        fork = zero_at // window * window  # the start of the window that holds zero_at
+        state, head = span(ep, length, None, 0, fork, state)
+        _, normal = span(ep, length, None, fork, length, state)
+        _, zeroed = span(ep, length, zero_at, fork, length, state)
+        return tuple(
+            np.concatenate(head + tail, axis=2)[:, :, :length] for tail in (normal, zeroed)
+        )
+
+    return Evaluator(run, with_zeroed)
 
 
 def step_rmse(row_mse: np.ndarray) -> np.ndarray:
@@ -965,8 +1003,10 @@ def run_benchmark(
                 t_recall += t2 - t1
                 backs = []
                 for tr, evaluate in zip(trained, evaluators, strict=True):
-                    rows = evaluate(ep, sched.total_steps)
-                    z = evaluate(ep, sched.total_steps, sched.backward_start) if zeroed else None
+                    if zeroed:
+                        rows, z = evaluate.with_zeroed(ep, sched.total_steps, sched.backward_start)
+                    else:
+                        rows, z = evaluate(ep, sched.total_steps), None
                     out.append(CellResult(tr.kind, protocol, delta, sched.backward_start,
                                           sched.forward_steps, step_rmse(rows),
                                           None if z is None else step_rmse(z)))  # fmt: skip

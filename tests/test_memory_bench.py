@@ -272,8 +272,16 @@ def test_zeroed_evaluation_forgets_exactly_at_the_switch(scripted_steps):
     _, out = trained.estimator.sequence(p1, trained.estimator.initial_state(1), obs, resets)
     ref = np.mean((np.asarray(out.map) - np.asarray(ep.map[:, at:])) ** 2, axis=-1)
     np.testing.assert_allclose(zeroed[1, :, at:], ref, rtol=1e-4, atol=1e-6)
+    # The benchmark's form forks the zeroed run at the window holding `at` (35): the same numbers
+    # as the two full replays above, for a switch inside a window and on a window's first step.
+    for switch in (at, 35):
+        both = evaluate.with_zeroed(ep, T, switch)
+        np.testing.assert_array_equal(both[0], normal)
+        np.testing.assert_array_equal(both[1], evaluate(ep, T, switch))
     with pytest.raises(ValueError, match="zero_at"):
         evaluate(ep, T, T)
+    with pytest.raises(ValueError, match="zero_at"):
+        evaluate.with_zeroed(ep, T, T)
 
 
 def _episodes_pair(scripted_steps):
