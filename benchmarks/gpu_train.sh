@@ -15,8 +15,8 @@
 #   bash benchmarks/gpu_train.sh start MIN [ARGS]    a fresh paper-preset run (runs/deltanet)
 #   bash benchmarks/gpu_train.sh continue MIN [ARGS] resume runs/deltanet (this machine, if warm) or
 #                                                    pretrained/deltanet (the committed compact one);
-#                                                    ARGS repeat the run's non-preset PPO fields
-#                                                    (e.g. --ppo.num-envs 2048 --ppo.num-minibatches 32)
+#                                                    the run's config.json gives the defaults;
+#                                                    ARGS change fields that a resume may change
 #   bash benchmarks/gpu_train.sh eval [ARGS]         evaluate runs/deltanet (ARGS go to evaluate)
 #
 #   e.g. ARMS="feet=--env.control.collision=feet shanks=--env.control.collision=feet_shanks"

@@ -196,6 +196,14 @@ def make_config(
 ) -> TrainConfig:
     """A preset (default: `default_preset()`) with the common options and dotted overrides."""
     cfg = preset_config(preset or default_preset())
+    common = common_overrides(backbone, seed, run_dir)
+    return apply_overrides(cfg, {**common, **dict(overrides or {})})
+
+
+def common_overrides(
+    backbone: str | None = None, seed: int | None = None, run_dir: str | None = None
+) -> dict[str, Any]:
+    """The dotted overrides of the common options (None: leave the field as it is)."""
     common: dict[str, Any] = {}
     if backbone is not None:
         if backbone not in BACKBONES:
@@ -205,7 +213,7 @@ def make_config(
         common["run.seed"] = seed
     if run_dir is not None:
         common["run.run_dir"] = str(run_dir)
-    return apply_overrides(cfg, {**common, **dict(overrides or {})})
+    return common
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -253,8 +261,14 @@ def save_config(cfg: TrainConfig, path: str | Path, preset: str | None = None) -
 
 def load_config(path: str | Path) -> TrainConfig:
     """Read a config written by `save_config` (or a bare `to_dict` JSON)."""
+    return load_config_and_preset(path)[0]
+
+
+def load_config_and_preset(path: str | Path) -> tuple[TrainConfig, str | None]:
+    """A config written by `save_config` and the preset it started from (None if not recorded)."""
     data = json.loads(Path(path).read_text())
-    return from_dict(TrainConfig, data.get("config", data))
+    preset = data.get("preset") if "config" in data else None
+    return from_dict(TrainConfig, data.get("config", data)), preset
 
 
 # ----------------------------------------------------------------------------------------------
@@ -294,6 +308,30 @@ def _shortcut(rest: list[str], flag: str) -> tuple[str | None, list[str]]:
     return value, out
 
 
+def _peek(rest: Sequence[str], flag: str) -> str | None:
+    """The value of `flag VALUE` / `flag=VALUE` in `rest` (the last one), without removing it."""
+    return _shortcut(list(rest), flag)[0]
+
+
+def _resume_base(run_dir: str, preset: str | None) -> tuple[TrainConfig, str | None] | None:
+    """The stored config of the run in `run_dir` (and its preset) as a resume's defaults."""
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        return None  # train() reports a run dir with nothing to resume
+    try:
+        stored, stored_preset = load_config_and_preset(path)
+    except (ValueError, TypeError, json.JSONDecodeError) as err:
+        raise ValueError(f"--resume: cannot read {path}: {err}") from None
+    if preset is not None and stored_preset is not None and preset != stored_preset:
+        raise ValueError(
+            f"--resume: {run_dir} was started from --preset {stored_preset}, not {preset}; a resume "
+            "continues the run's stored config (config.json): pass only the fields to change"
+        )
+    # A time budget belongs to one call, a warm start to a run's first call: neither carries over.
+    once = {"run.time_budget_min": None, "run.init_from": None}
+    return apply_overrides(stored, once), stored_preset or preset
+
+
 def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str]:
     """Parse the training command line into (config, preset name).
 
@@ -301,6 +339,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str]:
     `--seed`, `--run-dir`, `--resume`, `--time-budget-min` and `--init-from` are shortcuts for
     their config fields; every other
     field is `--<section>.<field>` (e.g. `--ppo.learning-rate 3e-4`, `--env.command.t-forward 8`).
+    A resume (`--resume` or `--run.resume`) takes its defaults from the run's own `config.json`,
+    so only the fields to change are given again.
     """
     import sys
 
@@ -308,19 +348,28 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str]:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     preset, rest = _preset_arg(argv)
-    preset = preset or default_preset()
     backbone, rest = _shortcut(rest, "--backbone")
     seed, rest = _shortcut(rest, "--seed")
     run_dir, rest = _shortcut(rest, "--run-dir")
     budget, rest = _shortcut(rest, "--time-budget-min")
     init_from, rest = _shortcut(rest, "--init-from")
-    resume = "--resume" in rest
+    resume = "--resume" in rest or "--run.resume" in rest
     rest = [a for a in rest if a != "--resume"]
-    if resume and run_dir is None and not any(a.startswith("--run.run-dir") for a in rest):
+    run_dir_value = run_dir if run_dir is not None else _peek(rest, "--run.run-dir")
+    if resume and run_dir_value is None:
         raise ValueError("--resume needs --run-dir DIR: the run directory to continue")
-    base = make_config(
-        preset, backbone=backbone, seed=None if seed is None else int(seed), run_dir=run_dir
-    )
+    if seed is not None:
+        try:
+            seed = int(seed)
+        except ValueError:
+            raise ValueError(f"--seed needs an integer, got {seed!r}") from None
+    stored = _resume_base(run_dir_value, preset) if resume else None
+    if stored is None:
+        preset = preset or default_preset()
+        base = make_config(preset, backbone=backbone, seed=seed, run_dir=run_dir)
+    else:
+        base, preset = stored[0], stored[1] or default_preset()
+        base = apply_overrides(base, common_overrides(backbone, seed, run_dir))
     extra: dict[str, Any] = {"run.resume": True} if resume else {}
     if budget is not None:
         try:
@@ -337,8 +386,8 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str]:
         prog="train.py",
         description=(
             "Train the LF2WB estimator + policy with windowed PPO. Shortcuts: --preset tiny|paper, "
-            f"--backbone {{{','.join(BACKBONES)}}}, --seed N, --run-dir DIR, --resume, "
-            "--time-budget-min MIN, --init-from RUN_OR_CHECKPOINT."
+            f"--backbone {{{','.join(BACKBONES)}}}, --seed N, --run-dir DIR, --resume (the run's "
+            "config.json gives the defaults), --time-budget-min MIN, --init-from RUN_OR_CHECKPOINT."
         ),
     )
     return cfg, preset

@@ -438,8 +438,37 @@ def test_init_from_warm_starts_a_run_with_another_env_config(fake_trainer, tmp_p
 def test_resume_needs_a_run_dir():
     with pytest.raises(ValueError, match="--resume needs --run-dir"):
         C.parse_args(["--preset", "tiny", "--resume"])
+    with pytest.raises(ValueError, match="--resume needs --run-dir"):
+        C.parse_args(["--preset", "tiny", "--run.resume"])
+    with pytest.raises(ValueError, match="--seed needs an integer, got 'abc'"):
+        C.parse_args(["--seed", "abc"])
     cfg, _ = C.parse_args(["--preset", "tiny", "--time-budget-min", "8", "--init-from", "runs/a"])
     assert cfg.run.time_budget_min == 8.0 and cfg.run.init_from == "runs/a"
+
+
+def test_resume_takes_its_defaults_from_the_runs_config(tmp_path):
+    """`--resume` reads the run's config.json (and its preset): the flags it was started with
+    need not be typed again, a flag given now still applies, a per-call budget does not carry."""
+    started = C.make_config(
+        "paper",
+        backbone="lstm",
+        run_dir=str(tmp_path / "old_place"),
+        overrides={"ppo.learning_rate": 3e-4, "run.time_budget_min": 8.0, "ppo.num_envs": 64},
+    )
+    C.save_config(started, tmp_path / "config.json", preset="paper")
+    cfg, preset = C.parse_args(
+        ["--run-dir", str(tmp_path), "--resume", "--ppo.entropy-coef", "0.02"]
+    )
+    assert preset == "paper" and cfg.run.resume and cfg.run.run_dir == str(tmp_path)
+    assert cfg.backbone == "lstm" and cfg.ppo.learning_rate == 3e-4 and cfg.ppo.num_envs == 64
+    assert cfg.ppo.entropy_coef == 0.02 and cfg.run.time_budget_min is None
+    again, _ = C.parse_args(["--run.run-dir", str(tmp_path), "--run.resume", "--preset", "paper"])
+    assert again.ppo.learning_rate == 3e-4 and again.run.resume
+    with pytest.raises(ValueError, match="started from --preset paper, not tiny"):
+        C.parse_args(["--preset", "tiny", "--run-dir", str(tmp_path), "--resume"])
+    (tmp_path / "config.json").write_text("{not json")
+    with pytest.raises(ValueError, match="cannot read"):
+        C.parse_args(["--run-dir", str(tmp_path), "--resume"])
 
 
 @pytest.mark.slow
