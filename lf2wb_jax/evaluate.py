@@ -19,8 +19,9 @@ causes, and the estimator's backward-phase map RMSE (pooled over steps before an
 initial state at the first backward step (any backbone) and reports that beside the normal run;
 `--tracking` also runs each protocol on flat lanes and reports mean |v_x - v_cmd| per phase.
 
-Per run, in RUN_DIR/eval/: evaluation.md, evaluation.csv, evaluation_traces.npz and
-evaluation_rmse.png (and evaluation_tracking.csv with --tracking). With several runs, also
+Per run, in RUN_DIR/eval/ (one run: --out-dir if given): evaluation.md, evaluation.csv,
+evaluation_traces.npz and evaluation_rmse.png (and evaluation_tracking.csv with --tracking; an
+older one is removed without it). With several runs, also
 comparison.md/.csv/_traces.npz/_rmse.png in --out-dir (default: beside the first run). The
 command says where it writes before it starts, shows a progress bar over the rollout batches,
 announces each compile, and lists the files it wrote at the end.
@@ -600,6 +601,8 @@ def write_tables(
                             f"{hi:.2f}", f"{c.collision_rate():.2f}",
                             f"{c.collision_steps.mean():.2f}", f"{c.backward_rmse():.5f}",
                             *causes, *z, device])  # fmt: skip
+    # An earlier evaluation's tracking table would otherwise sit beside tables it does not match.
+    (out_dir / f"{stem}_tracking.csv").unlink(missing_ok=True)
     if tracking:
         paths["tracking_csv"] = out_dir / f"{stem}_tracking.csv"
         with paths["tracking_csv"].open("w", newline="") as f:
@@ -652,7 +655,9 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
-def _plan_lines(cfg: EvalConfig, runs: Sequence[Path], comparison: Path | None) -> list[str]:
+def _plan_lines(
+    cfg: EvalConfig, runs: Sequence[Path], outs: Sequence[Path], comparison: Path | None
+) -> list[str]:
     """What main prints before any work: the size of the job, where it writes, and (on a CPU,
     for a large job) the options that make it small."""
     protocols, deltas = cfg.protocol_list(), P.parse_deltas(cfg.deltas)
@@ -668,8 +673,8 @@ def _plan_lines(cfg: EvalConfig, runs: Sequence[Path], comparison: Path | None) 
         + (f", plus {' and '.join(extras)}" if extras else "")
         + f" = {cfg.planned_env_steps() * len(runs):,} env steps"
     ]
-    for run in runs:
-        lines.append(f"  results of {run} go to {run / 'eval'}/ (evaluation.md, .csv, ...)")
+    for run, out in zip(runs, outs, strict=True):
+        lines.append(f"  results of {run} go to {out}/ (evaluation.md, .csv, ...)")
     if comparison is not None:
         lines.append(f"  the runs side by side go to {comparison}/ (comparison.md, .csv, ...)")
     if jax.devices()[0].platform == "cpu" and cfg.planned_env_steps() > CPU_HINT_ENV_STEPS:
@@ -715,7 +720,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
         default=None,
         help="seconds at the start of each phase left out of the tracking error (default 1)",
     )
-    ap.add_argument("--out-dir", type=Path, default=None, help="comparison output (several runs)")
+    ap.add_argument(
+        "--out-dir",
+        type=Path,
+        default=None,
+        help="one run: where its evaluation.* go (default RUN_DIR/eval); several runs: where "
+        "comparison.* go (default beside the first run; each run's own tables in RUN_DIR/eval)",
+    )
     args = ap.parse_args(argv)
     try:
         cfg = _config_from_args(args)
@@ -723,14 +734,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
         cli.fail(PROG, str(err))
     runs = [Path(r) for r in args.runs]
     comparison = (args.out_dir or runs[0].parent / "comparison") if len(runs) > 1 else None
+    run_out = [args.out_dir if len(runs) == 1 and args.out_dir else r / "eval" for r in runs]
     # Every run is loaded before any is evaluated: a bad directory costs seconds, not the
     # minutes spent on the runs before it.
     policies = [cli.load_policy_or_exit(PROG, run) for run in runs]
-    for line in _plan_lines(cfg, runs, comparison):
+    for line in _plan_lines(cfg, runs, run_out, comparison):
         print(line, flush=True)
     enable_compilation_cache()
     results, tracked, written = [], [], []
-    for run, policy in zip(runs, policies, strict=True):
+    for run, out, policy in zip(runs, run_out, policies, strict=True):
         label = run_label(policy, run)
         with tqdm(total=cfg.planned_batches(), desc=label, unit="batch", dynamic_ncols=True) as bar:
             log = lambda s: tqdm.write(s, file=sys.stdout)
@@ -743,14 +755,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
                 cli.fail(PROG, f"{run}: {err}")
         note = f"Run: {run.resolve()} (checkpoint step {policy.step}). "
         track_rows = [(label, tracking)] if cfg.tracking else []
-        paths = write_tables(run / "eval", "evaluation", [(label, cells)], cfg, note, track_rows)
-        (run / "eval" / "eval_config.json").write_text(
-            json.dumps(dataclasses.asdict(cfg), indent=1)
-        )
+        paths = write_tables(out, "evaluation", [(label, cells)], cfg, note, track_rows)
+        (out / "eval_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1))
         print(paths["markdown"].read_text(), flush=True)
         results.append((label, cells))
         tracked += track_rows
-        written += [*paths.values(), run / "eval" / "eval_config.json"]
+        written += [*paths.values(), out / "eval_config.json"]
     if comparison is not None:
         paths = write_tables(comparison, "comparison", results, cfg, "Runs side by side. ", tracked)
         print(paths["markdown"].read_text(), flush=True)

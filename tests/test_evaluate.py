@@ -358,13 +358,26 @@ def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(
     assert float(track["forward_mean_mps"]) == pytest.approx(0.1, abs=1e-5)
     assert float(track["backward_mean_mps"]) == pytest.approx(0.2, abs=1e-5)
     assert track["backward_trials"] == "3" and track["settle_s"] == "0.04"
+    # Without --tracking, a later evaluation of the run into --out-dir leaves RUN/eval as it was
+    # and writes no tracking table, and one into RUN/eval removes the earlier tracking table.
+    quick = [str(run), "--protocols", "P1", "--durations", "P1=0.2,0.2", "--deltas", "0.2",
+             "--trials", "2", "--lanes-per-delta", "2"]  # fmt: skip
+    before = {p.name: p.read_bytes() for p in (run / "eval").iterdir()}
+    elsewhere = E.main([*quick, "--out-dir", str(tmp_path / "elsewhere")])
+    assert elsewhere["markdown"] == tmp_path / "elsewhere" / "evaluation.md"
+    assert {p.name: p.read_bytes() for p in (run / "eval").iterdir()} == before
+    assert not (tmp_path / "elsewhere" / "evaluation_tracking.csv").exists()
+    E.main(quick)
+    assert not (run / "eval" / "evaluation_tracking.csv").exists()
+    assert next(csv.DictReader((run / "eval" / "evaluation.csv").open()))["trials"] == "2"
 
 
 def test_a_large_job_on_a_cpu_suggests_smaller_options():
-    big = E._plan_lines(E.EvalConfig(), [Path("runs/a")], None)
+    big = E._plan_lines(E.EvalConfig(), [Path("runs/a")], [Path("runs/a/eval")], None)
     assert big[0].startswith("evaluate: 1 run x 5 protocols x 4 deltas x 381 trials = ")
     assert any(E.QUICK_OPTIONS in line for line in big) == (jax.devices()[0].platform == "cpu")
-    small = E._plan_lines(_cfg(trials=3), [Path("runs/a"), Path("runs/b")], Path("cmp"))
+    runs = [Path("runs/a"), Path("runs/b")]
+    small = E._plan_lines(_cfg(trials=3), runs, [r / "eval" for r in runs], Path("cmp"))
     assert not any(E.QUICK_OPTIONS in line for line in small)
     assert "  the runs side by side go to cmp/ (comparison.md, .csv, ...)" in small
     with pytest.raises(ValueError, match="tracking_settle_s=0.2 s leaves nothing"):
