@@ -52,9 +52,9 @@ import optax
 from envs import depth as depth_lib
 from envs import elevation as elevation_lib
 from envs import terrain as terrain_lib
+from lf2wb_jax import cli, scripted
 from lf2wb_jax import normalizer as nz
 from lf2wb_jax import protocols as P
-from lf2wb_jax import scripted
 from networks import backbones as bb
 from networks import estimator as est_lib
 
@@ -1365,40 +1365,8 @@ def _floats(text: str, what: str) -> tuple[float, ...]:
         raise ValueError(f"{what}: expected a comma list of numbers, got {text!r}") from None
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
-    """Command line: run the benchmark and write its outputs."""
-    ap = argparse.ArgumentParser(
-        prog="python -m lf2wb_jax.memory_bench", description=__doc__.split("\n")[0]
-    )
-    ap.add_argument(
-        "--size",
-        choices=("tiny", "full"),
-        default=None,
-        help="default: full on GPU/TPU, tiny on CPU",
-    )
-    ap.add_argument("--out-dir", type=Path, default=Path("runs/memory_bench"))
-    ap.add_argument("--out", type=Path, default=None, help="also copy the Markdown table here")
-    ap.add_argument("--backbones", default=None, help=f"comma list from {','.join(bb.BACKBONES)}")
-    ap.add_argument("--protocols", default=None, help="comma list, e.g. P1,P3")
-    ap.add_argument("--deltas", default=None, help="comma list in (0, 1]")
-    ap.add_argument("--p5-backward-s", type=float, default=None)
-    ap.add_argument("--updates", type=int, default=None)
-    ap.add_argument("--seeds", type=int, default=None, help="training seeds per backbone")
-    ap.add_argument(
-        "--pauses", default=None, help="seconds standing before the backward phase, e.g. 0,5,10,20"
-    )
-    ap.add_argument("--pause-protocol", default=None, help="protocol the pauses go into (P1)")
-    ap.add_argument("--eval-lanes", type=int, default=None)
-    ap.add_argument("--train-lanes", type=int, default=None)
-    ap.add_argument("--rows", type=int, default=None, help="training streams per seed")
-    ap.add_argument("--seed", type=int, default=None)
-    ap.add_argument(
-        "--retrain",
-        action="store_true",
-        help="train even where OUT_DIR/trained/ holds estimators trained with the same settings",
-    )
-    args = ap.parse_args(argv)
-    size = args.size or default_size()
+def _config_from_args(args: argparse.Namespace, size: str) -> BenchConfig:
+    """The benchmark's config from the command line; a bad value raises ValueError naming it."""
     cfg = tiny_config() if size == "tiny" else full_config()
     overrides: dict[str, Any] = {}
     if args.backbones:
@@ -1414,6 +1382,59 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     cfg = dataclasses.replace(cfg, **overrides)
+    for p in cfg.protocol_list() + cfg.pause_list():  # unknown names and long lanes fail here
+        terrain_lib.check_lane_fits(cfg.terrain, p.forward_s, cfg.walk.command.forward_speed[1])
+    return cfg
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
+    """Command line: run the benchmark and write its outputs."""
+    ap = argparse.ArgumentParser(
+        prog="python -m lf2wb_jax.memory_bench", description=__doc__.split("\n")[0]
+    )
+    ap.add_argument(
+        "--size",
+        choices=("tiny", "full"),
+        default=None,
+        help="default: full on GPU/TPU, tiny on CPU",
+    )
+    ap.add_argument(
+        "--out-dir",
+        type=Path,
+        default=Path("runs/memory_bench"),
+        help="tables, CSVs, plots and trained/ (the estimators, reused by a later run; default "
+        "%(default)s)",
+    )
+    ap.add_argument("--out", type=Path, default=None, help="also copy the Markdown table here")
+    ap.add_argument("--backbones", default=None, help=f"comma list from {','.join(bb.BACKBONES)}")
+    ap.add_argument("--protocols", default=None, help="comma list, e.g. P1,P3")
+    ap.add_argument("--deltas", default=None, help="comma list in (0, 1]")
+    ap.add_argument("--p5-backward-s", type=float, default=None)
+    ap.add_argument(
+        "--updates", type=int, default=None, help="Adam steps per backbone and seed (full: 600)"
+    )
+    ap.add_argument("--seeds", type=int, default=None, help="training seeds per backbone")
+    ap.add_argument(
+        "--pauses", default=None, help="seconds standing before the backward phase, e.g. 0,5,10,20"
+    )
+    ap.add_argument("--pause-protocol", default=None, help="protocol the pauses go into (P1)")
+    ap.add_argument("--eval-lanes", type=int, default=None, help="lanes per cell (full: 32)")
+    ap.add_argument(
+        "--train-lanes", type=int, default=None, help="pre-rendered training walks (full: 512)"
+    )
+    ap.add_argument("--rows", type=int, default=None, help="training streams per seed")
+    ap.add_argument("--seed", type=int, default=None, help="first training seed (default 0)")
+    ap.add_argument(
+        "--retrain",
+        action="store_true",
+        help="train even where OUT_DIR/trained/ holds estimators trained with the same settings",
+    )
+    args = ap.parse_args(argv)
+    size = args.size or default_size()
+    try:  # a bad option is one line and exit code 2, before anything is compiled
+        cfg = _config_from_args(args, size)
+    except ValueError as err:
+        cli.fail("memory_bench", str(err))
     from lf2wb_jax.jax_setup import enable_compilation_cache, set_matmul_precision
 
     enable_compilation_cache()

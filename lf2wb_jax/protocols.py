@@ -160,20 +160,31 @@ def get_protocols(
     which defines a custom protocol.
     """
     table = paper_protocols(p5_backward_s)
+
+    def key(name: str) -> str:  # p1 and P1 are the paper's P1
+        return name.upper() if name.upper() in table else name
+
+    overridden = []
     for name, (fwd, bwd) in (durations or {}).items():
-        table[name] = Protocol(name, float(fwd), float(bwd))
+        table[key(name)] = Protocol(key(name), float(fwd), float(bwd))
+        overridden.append(key(name))
     if names is None:
         return list(table.values())
     if isinstance(names, str):
         names = [n.strip() for n in names.split(",") if n.strip()]
     out = []
     for name in names:
-        key = name.upper() if name.upper() in table else name
-        if key not in table:
+        if key(name) not in table:
             raise ValueError(f"unknown protocol {name!r}; known: {', '.join(table)}")
-        out.append(table[key])
+        out.append(table[key(name)])
     if not out:
         raise ValueError("no protocol selected")
+    unused = [n for n in overridden if n not in {p.name for p in out}]
+    if unused:
+        raise ValueError(
+            f"durations given for {', '.join(unused)}, which is not among the selected protocols "
+            f"({', '.join(p.name for p in out)})"
+        )
     return out
 
 
@@ -218,8 +229,11 @@ def parse_deltas(deltas: str | Sequence[float] | None) -> tuple[float, ...]:
     if deltas is None:
         return DELTAS
     if isinstance(deltas, str):
-        deltas = [float(d) for d in deltas.split(",") if d.strip()]
-    out = tuple(float(d) for d in deltas)
+        deltas = [d for d in deltas.split(",") if d.strip()]
+    try:
+        out = tuple(float(d) for d in deltas)
+    except ValueError:
+        raise ValueError(f"difficulty deltas must be numbers in (0, 1], got {deltas!r}") from None
     if not out:
         raise ValueError("no difficulty delta selected")
     for d in out:

@@ -382,8 +382,22 @@ def test_memory_bench_tiny_end_to_end_writes_its_files(tmp_path):
     assert not any(line.startswith("trained deltanet") for line in logs)
 
 
-def test_memory_bench_bad_input_is_a_clear_error():
+def test_memory_bench_bad_input_is_a_clear_error(capsys):
     from lf2wb_jax import memory_bench as mb
+
+    # On the command line: one line naming what was wrong and exit code 2, before any compile.
+    for args, message in (
+        (["--protocols", "P9"], "unknown protocol 'P9'"),
+        (["--backbones", "bogus"], "unknown backbone 'bogus'"),
+        (["--deltas", "abc"], "deltas must be numbers"),
+        (["--seeds", "0"], "BenchConfig.seeds"),
+        (["--pauses", "0,five"], "--pauses"),
+    ):
+        with pytest.raises(SystemExit) as exit_:
+            mb.main(["--size", "tiny", *args])
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and err.startswith("memory_bench: error: ") and message in err
+        assert err.count("\n") == 1
 
     with pytest.raises(ValueError, match="unknown protocol 'P9'"):
         mb.tiny_config(protocols=("P1", "P9"))
@@ -397,8 +411,6 @@ def test_memory_bench_bad_input_is_a_clear_error():
         mb.tiny_config(pauses=(0.0, -5.0))
     with pytest.raises(ValueError, match="unknown protocol 'P7'"):
         mb.tiny_config(pause_protocol="P7")
-    with pytest.raises(ValueError, match="--pauses"):
-        mb.main(["--size", "tiny", "--pauses", "0,five"])
     with pytest.raises(ValueError, match="pause_s"):
         P.Protocol("P1", 10.0, 10.0, pause_s=-1.0)
 

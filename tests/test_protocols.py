@@ -34,6 +34,8 @@ def test_configurable_durations_and_p5_variant():
     (p2,) = P.get_protocols(["p2"], durations={"P2": (4.0, 2.0)})
     sched = p2.schedule(dt=0.1)
     assert (sched.forward_steps, sched.backward_steps) == (40, 20)
+    (lower,) = P.get_protocols("p1", durations={"p1": (2.0, 2.0)})  # p1 is the paper's P1
+    assert (lower.name, lower.forward_s) == ("P1", 2.0)
     (custom,) = P.get_protocols("X", durations={"X": (0.5, 0.3)})
     assert custom.schedule(0.02).total_steps == 40
     assert [p.name for p in P.get_protocols()] == ["P1", "P2", "P3", "P4", "P5"]
@@ -43,6 +45,10 @@ def test_configurable_durations_and_p5_variant():
 def test_bad_protocol_input_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown protocol 'P9'"):
         P.get_protocols("P1,P9")
+    with pytest.raises(ValueError, match="durations given for P9, which is not among the selected"):
+        P.get_protocols("P1", durations={"P9": (2.0, 2.0)})  # would be silently unused
+    with pytest.raises(ValueError, match="deltas must be numbers in \\(0, 1\\], got \\['abc'\\]"):
+        P.parse_deltas("abc")
     with pytest.raises(ValueError, match="forward_s"):
         P.Protocol("P1", 0.0, 10.0)
     with pytest.raises(ValueError, match="not a positive multiple of dt"):
