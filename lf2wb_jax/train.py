@@ -455,6 +455,7 @@ def train(
     total = cfg.run.iterations
     end = total if stop_after is None else min(total, start + stop_after)
     budget_s = None if cfg.run.time_budget_min is None else 60.0 * cfg.run.time_budget_min
+    budget_stop = False  # whether the wall-clock budget ended this call before `total`
     log = MetricsLog(run_dir, cfg.run.tensorboard, start)
     checkpoints = _Checkpoints(run_dir, cfg, saved=start if points else None)
     bar = _progress(cfg, start, total)
@@ -485,12 +486,13 @@ def train(
                 if scalars.get("episode/count", 0.0) > 0:
                     last = scalars
                 checkpoints.finish()  # before this iteration is logged (see `_Checkpoints`)
-                if it % cfg.run.log_every == 0 or it == end:
-                    log.write(scalars)
+                # Decided before the log row, so the row of the last iteration is always written.
                 if time_budget_s is not None and time.perf_counter() - wall0 >= time_budget_s:
                     end = it
                 if budget_s is not None and time.perf_counter() - t_call >= budget_s:
-                    end = it
+                    end, budget_stop = it, it < total
+                if it % cfg.run.log_every == 0 or it == end:
+                    log.write(scalars)
                 if it % cfg.run.checkpoint_every == 0 or it == total or it == end:
                     checkpoints.start(it, state)
                 _show(bar, scalars, last)
@@ -510,6 +512,12 @@ def train(
         log.close()
         if bar is not None:
             bar.close()
+    if main and budget_stop:
+        print(
+            f"time budget of {cfg.run.time_budget_min:g} min reached after iteration {it} of "
+            f"{total}; continue with --resume",
+            flush=True,
+        )
     if main and checkpoints.saved is not None:
         _print_outputs(run_dir, checkpoints.saved)
     return run_dir

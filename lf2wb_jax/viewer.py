@@ -13,7 +13,9 @@ poses, point clouds and images inside `server.atomic()`, so a browser never draw
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import ipaddress
 import socket
 import threading
@@ -456,7 +458,10 @@ def export(rec: Recording, path: str | Path, stride: int = 1) -> Path:
         raise ValueError(f"export path must end in .viser or .html, got {path}")
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
-    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    # A private server that nobody connects to: viser prints its address banner (and a stop
+    # line) whatever `verbose` says, which would read as a live server after `--no-serve`.
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     try:
         scene = RolloutScene(server, rec)
         serializer = server.get_scene_serializer()
@@ -469,7 +474,8 @@ def export(rec: Recording, path: str | Path, stride: int = 1) -> Path:
         else:
             path.write_bytes(serializer.serialize())
     finally:
-        server.stop()
+        with contextlib.redirect_stdout(io.StringIO()):
+            server.stop()
     return path
 
 
@@ -521,6 +527,15 @@ class ViewerArgs:
             raise ValueError(f"export must end in .viser or .html, got {self.export}")
         if self.no_serve and self.record is None and self.export is None:
             raise ValueError("no_serve=True needs --record or --export, or there is nothing to do")
+        if self.replay is None:  # checked here, not after a minute of compiling the rollout
+            from envs.terrain import TERRAIN_TYPES  # needs JAX, which a replay does not
+            from lf2wb_jax.protocols import get_protocols
+
+            get_protocols([self.protocol])
+            if self.terrain_type not in TERRAIN_TYPES:
+                raise ValueError(
+                    f"terrain_type must be one of {TERRAIN_TYPES}, got {self.terrain_type!r}"
+                )
 
 
 def make_recording(args: ViewerArgs) -> Recording:
@@ -559,6 +574,10 @@ def _cli_recording(args: ViewerArgs) -> Recording:
 
 def main(args: ViewerArgs) -> None:
     """Build or load the recording, save/export it if asked, and serve it until Ctrl-C."""
+    if args.replay is None:
+        where = args.run_dir or "the scripted walk"
+        print(f"viewer: rolling out {args.protocol} at delta {args.delta} on {args.terrain_type} "
+              f"lanes ({where}); the first rollout compiles (about a minute on a CPU; cached after)", flush=True)  # fmt: skip
     rec = _cli_recording(args)
     if args.record is not None:
         print(f"recording saved to {rec.save(args.record)}")

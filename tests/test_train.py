@@ -313,14 +313,18 @@ def _adam_counts(tree):
     return [int(x) for p, x in leaves if "count" in jax.tree_util.keystr(p)]
 
 
-def test_time_budget_stops_after_the_crossing_iteration_and_checkpoints(fake_trainer, tmp_path):
+def test_time_budget_stops_after_the_crossing_iteration_and_checkpoints(
+    fake_trainer, tmp_path, capsys
+):
     from lf2wb_jax.train import COMPACT_DIR
 
     cfg = fake_train_config(
-        tmp_path / "budget", **{"run.iterations": 50, "run.checkpoint_every": 20}
+        tmp_path / "budget",
+        **{"run.iterations": 50, "run.checkpoint_every": 20, "run.log_every": 7},
     )
     run_dir = train(C.apply_overrides(cfg, {"run.time_budget_min": 1e-9}), trainer=fake_trainer)
-    assert [r["iteration"] for r in read_metrics(run_dir)] == [1]
+    assert "time budget of 1e-09 min reached after iteration 1 of 50" in capsys.readouterr().out
+    assert [r["iteration"] for r in read_metrics(run_dir)] == [1]  # logged though 1 % 7 != 0
     assert ckpt.latest_step(run_dir / CHECKPOINT_DIR) == 1
     assert ckpt.latest_step(run_dir / COMPACT_DIR) == 1
     with pytest.raises(ValueError, match="time_budget_min"):
