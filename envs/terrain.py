@@ -50,7 +50,7 @@ def _is_multiple(value: float, step: float) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class TerrainConfig:
-    """The lane grid: levels x types lanes of step-and-gap terrain (metres, paper preset).
+    """The lane grid: levels x types lanes of step-and-gap terrain (m; defaults: the paper preset).
 
     The lane must hold `protocol_forward_s` seconds of walking at `max_forward_speed` from the start
     pose plus `end_margin` (so the 1.25 m of map ahead of the body stays on the lane).

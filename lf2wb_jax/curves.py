@@ -145,7 +145,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR")
     parser.add_argument("--out", type=Path, default=None, help="PNG path (RUN_DIR/curves.png)")
     parser.add_argument("--title", default=None)
-    parser.add_argument("--terms", type=Path, default=None, help="also plot the reward terms here")
+    parser.add_argument(
+        "--terms", type=Path, default=None, help="also plot the reward terms, into this PNG path"
+    )
     args = parser.parse_args(argv)
     for run_dir in args.run_dirs:
         if not (run_dir / "metrics.jsonl").is_file():

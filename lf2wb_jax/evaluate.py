@@ -691,18 +691,47 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
         prog="python -m lf2wb_jax.evaluate", description=__doc__.split("\n")[0]
     )
     ap.add_argument("runs", nargs="+", help="run directories (or checkpoint directories)")
-    ap.add_argument("--protocols", default=",".join(EvalConfig.protocols))
+    ap.add_argument(
+        "--protocols",
+        default=",".join(EvalConfig.protocols),
+        help="comma list of P1-P5 (and names given --durations); default %(default)s",
+    )
     ap.add_argument("--deltas", default=None, help="comma list in (0, 1] (default 0.2,0.4,0.6,0.8)")
     ap.add_argument(
         "--trials", type=int, default=None, help="trials per cell (default 381: +-5 points)"
     )
-    ap.add_argument("--p5-backward-s", type=float, default=30.0)
     ap.add_argument(
-        "--durations", action="append", default=[], metavar="NAME=F,B", help="e.g. P1=2,2"
+        "--p5-backward-s",
+        type=float,
+        default=30.0,
+        help="P5's backward seconds: %(default)s as Table I's header (the paper's text says 20)",
     )
-    ap.add_argument("--lanes-per-delta", type=int, default=None)
-    ap.add_argument("--batch", type=int, default=None, help="trials simulated at once")
-    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument(
+        "--durations",
+        action="append",
+        default=[],
+        metavar="NAME=F,B",
+        help="forward and backward seconds of a protocol (repeatable), e.g. P1=2,2",
+    )
+    ap.add_argument(
+        "--lanes-per-delta",
+        type=int,
+        default=None,
+        help=f"distinct lanes per delta, types cycled (default {EvalConfig.lanes_per_delta})",
+    )
+    ap.add_argument(
+        "--batch",
+        type=int,
+        default=None,
+        help=f"trials simulated at once (default {EvalConfig.batch})",
+    )
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help=f"seed of the trials' lanes, speeds and physics (default {EvalConfig.seed}, "
+        "not one used in training)",
+    )
     ap.add_argument(
         "--zero-memory-at-switch",
         action="store_true",

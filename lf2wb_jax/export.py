@@ -774,11 +774,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     parser.add_argument("run_dir", type=Path, help="run directory written by train.py")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
-    parser.add_argument("--format", choices=FORMATS, default="all", help="what to write")
-    parser.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
-    parser.add_argument("--opset", type=int, default=23, help="ONNX opset (17-23)")
     parser.add_argument(
-        "--jax-platforms", default="cpu,cuda", help="jax.export platforms, comma separated"
+        "--format", choices=FORMATS, default="all", help="what to write (default %(default)s)"
+    )
+    parser.add_argument("--force", action="store_true", help="overwrite a non-empty --out")
+    parser.add_argument(
+        "--opset", type=int, default=23, help="ONNX opset, 17-23 (default %(default)s)"
+    )
+    parser.add_argument(
+        "--jax-platforms",
+        default="cpu,cuda",
+        help="jax.export platforms, comma separated (default %(default)s)",
     )
     args = parser.parse_args(argv)
     try:
