@@ -979,6 +979,9 @@ def run_benchmark(
     t_render = t_eval = t_recall = 0.0
 
     lanes_at: dict[float, Lanes] = {}  # every protocol walks the same lanes at a delta
+    # Every evaluated cell by (protocol, delta): a pause of 0 s is its protocol's cell (the same
+    # name, schedule, key and lanes), so the pause pass takes it instead of computing it again.
+    done: dict[tuple[P.Protocol, float], list[CellResult]] = {}
 
     def run_cells(group: Sequence[P.Protocol], with_recall: bool) -> list[CellResult]:
         nonlocal t_render, t_eval, t_recall
@@ -987,6 +990,10 @@ def run_benchmark(
         for protocol in group:
             sched = protocol.schedule(dt)
             for delta in P.parse_deltas(cfg.deltas):
+                if not with_recall and (protocol, delta) in done:  # pause 0 is the P1 cell itself
+                    out += [dataclasses.replace(c, zeroed_rmse=None) for c in done[protocol, delta]]
+                    log(f"{protocol.label} delta={delta}: the same walks as above, reused")
+                    continue
                 t0 = time.perf_counter()
                 if delta not in lanes_at:
                     lanes_at[delta] = eval_lanes_for(cfg, delta)
@@ -1019,6 +1026,7 @@ def run_benchmark(
                         part = sums[i * cfg.seeds : (i + 1) * cfg.seeds]
                         recall.bins[(tr.kind, protocol.name, delta)] = (part, counts)
                     t_recall += time.perf_counter() - t3
+                done[protocol, delta] = out[-len(trained) :]
                 row = "  ".join(f"{c.backbone}={c.backward_rmse:.3f}" for c in out[-len(trained) :])
                 log(f"{protocol.label} delta={delta}: backward RMSE {row}")
         return out
