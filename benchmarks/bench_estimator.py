@@ -293,6 +293,11 @@ def _fmt(stats: dict | str) -> str:
     )
 
 
+def _progress(row: str) -> None:
+    """Each row on stderr as it is measured: a run cut off by a time limit keeps what it did."""
+    print(row, file=sys.stderr, flush=True)
+
+
 def _safe(fn, *a, **kw):
     try:
         return fn(*a, **kw)
@@ -337,6 +342,7 @@ def train_step(
     for kind in kinds:
         results[kind] = _safe(_train_step_stats, size, kind, envs, k, frames)
         rows.append(f"| {kind} | {_fmt(results[kind])} |")
+        _progress(rows[-1])
     if "transformer_xl" in kinds:
         default_w = _configs(size, "transformer_xl")[0].backbone.txl_window
         rows += [
@@ -354,6 +360,7 @@ def train_step(
                 stats = _safe(_train_step_stats, size, "transformer_xl", envs, k, frames,
                               txl_window=h)  # fmt: skip
             rows.append(f"| {h} | {h * 0.02:g} | {_fmt(stats)} |")
+            _progress(rows[-1])
         flat = [kk for kk in kinds if kk != "transformer_xl"]
         if flat:
             rows += [
