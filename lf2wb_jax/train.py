@@ -865,15 +865,16 @@ def _progress(cfg: TrainConfig, start: int, total: int) -> Any:
 
 
 def _show(bar: Any, scalars: dict[str, float], last_episodes: dict[str, float]) -> None:
+    """The progress bar's figures; ep_len is the last iteration in which episodes ended ('-' until one has)."""
     if bar is None:
         return
     bar.update(1)
-    ep = last_episodes or scalars
+    ep_len = last_episodes.get("episode/length") if last_episodes else None
     bar.set_postfix(
         {
             "steps/s": f"{scalars['time/env_steps_per_s']:.3g}",
             "reward": f"{scalars['rollout/reward_per_step']:.3f}",
-            "ep_len": f"{ep.get('episode/length', 0.0):.0f}",
+            "ep_len": "-" if ep_len is None else f"{ep_len:.0f}",
             "est": f"{scalars['loss/estimator']:.3g}",
         },
         refresh=False,
