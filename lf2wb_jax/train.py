@@ -865,7 +865,7 @@ def _progress(cfg: TrainConfig, start: int, total: int) -> Any:
 
 
 def _show(bar: Any, scalars: dict[str, float], last_episodes: dict[str, float]) -> None:
-    """The progress bar's figures; ep_len is the last iteration in which episodes ended ('-' until one has)."""
+    """The progress bar's figures; ep_len from the last iteration that ended episodes, else '-'."""
     if bar is None:
         return
     bar.update(1)
