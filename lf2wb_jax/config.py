@@ -332,6 +332,26 @@ def _resume_base(run_dir: str, preset: str | None) -> tuple[TrainConfig, str | N
     return apply_overrides(stored, once), stored_preset or preset
 
 
+SHORTCUTS = ("--preset", "--backbone", "--seed", "--run-dir", "--resume", "--time-budget-min",
+             "--init-from")  # fmt: skip
+
+
+def _check_plain_flags(rest: Sequence[str]) -> None:
+    """Refuse a dotless flag that is no shortcut (tyro's suggestions list only dotted fields)."""
+    import difflib
+
+    for arg in rest:
+        flag = arg.split("=", 1)[0]
+        if not flag.startswith("--") or "." in flag or flag in ("--help", "--resume"):
+            continue
+        near = difflib.get_close_matches(flag, SHORTCUTS, n=1, cutoff=0.6)
+        hint = f"did you mean {near[0]}? " if near else ""
+        raise ValueError(
+            f"unknown option {flag}: {hint}the shortcuts are {', '.join(SHORTCUTS)}; every other "
+            "option is a config field, --<section>.<field> (see --help)"
+        )
+
+
 def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str]:
     """Parse the training command line into (config, preset name).
 
@@ -353,6 +373,7 @@ def parse_args(argv: Sequence[str] | None = None) -> tuple[TrainConfig, str]:
     run_dir, rest = _shortcut(rest, "--run-dir")
     budget, rest = _shortcut(rest, "--time-budget-min")
     init_from, rest = _shortcut(rest, "--init-from")
+    _check_plain_flags(rest)
     resume = "--resume" in rest or "--run.resume" in rest
     rest = [a for a in rest if a != "--resume"]
     run_dir_value = run_dir if run_dir is not None else _peek(rest, "--run.run-dir")

@@ -446,6 +446,8 @@ def test_resume_needs_a_run_dir():
         C.parse_args(["--preset", "tiny", "--run.resume"])
     with pytest.raises(ValueError, match="--seed needs an integer, got 'abc'"):
         C.parse_args(["--seed", "abc"])
+    with pytest.raises(ValueError, match="unknown option --backbon: did you mean --backbone"):
+        C.parse_args(["--backbon", "lstm"])  # tyro's own suggestions list dotted fields only
     cfg, _ = C.parse_args(["--preset", "tiny", "--time-budget-min", "8", "--init-from", "runs/a"])
     assert cfg.run.time_budget_min == 8.0 and cfg.run.init_from == "runs/a"
 
