@@ -281,18 +281,33 @@ def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any
 
 
 def config_differences(
-    saved: Mapping[str, Any], current: Mapping[str, Any], ignore: Iterable[str] = RESUMABLE_FIELDS
+    saved: Mapping[str, Any],
+    current: Mapping[str, Any],
+    ignore: Iterable[str] = RESUMABLE_FIELDS,
+    allow_added: bool = False,
 ) -> list[str]:
-    """Dotted field names whose values differ (JSON-normalised), minus the `ignore`d ones."""
+    """Dotted field names whose values differ (JSON-normalised), minus the `ignore`d ones; with
+    `allow_added`, also minus the fields `saved` does not have (see `added_fields`)."""
     # A JSON round trip makes tuples and lists compare equal, as they do after a save.
     a = flatten_config(json.loads(json.dumps(saved)))
     b = flatten_config(json.loads(json.dumps(current)))
-    skip = set(ignore)
+    skip = set(ignore) | (set(b) - set(a) if allow_added else set())
     return sorted(
         f"{k}: checkpoint={a.get(k, '<missing>')!r} current={b.get(k, '<missing>')!r}"
         for k in set(a) | set(b)
         if k not in skip and a.get(k, "<missing>") != b.get(k, "<missing>")
     )
+
+
+def added_fields(
+    saved: Mapping[str, Any], current: Mapping[str, Any], ignore: Iterable[str] = RESUMABLE_FIELDS
+) -> dict[str, Any]:
+    """{dotted name: current value} of the fields `current` has and `saved` lacks (minus the
+    `ignore`d ones): fields the code gained after the checkpoint was written, which a resume
+    takes at their current values."""
+    a = flatten_config(json.loads(json.dumps(saved)))
+    b = flatten_config(json.loads(json.dumps(current)))
+    return {k: b[k] for k in sorted(set(b) - set(a) - set(ignore))}
 
 
 def _restore_item(
@@ -355,7 +370,8 @@ def read_config(directory: str | Path, step: int | None = None) -> tuple[dict[st
 def check_config(directory: str | Path, current: Mapping[str, Any], step: int | None = None) -> int:
     """Raise ConfigMismatchError if checkpoint `step` (default latest) has another config; return step."""
     saved, step = read_config(directory, step)
-    diffs = config_differences(saved, current)
+    # A field the checkpoint predates is no conflict: the code gained it later (added_fields).
+    diffs = config_differences(saved, current, allow_added=True)
     if diffs:
         raise ConfigMismatchError(
             f"checkpoint {directory} (step {step}) was written by another config:\n  "

@@ -346,9 +346,17 @@ def _prepare_run_dir(
         for i, point in enumerate(points):
             try:
                 ckpt.check_config(point.directory, to_dict(cfg), point.step)
+                saved, _ = ckpt.read_config(point.directory, point.step)
             except ckpt.DamagedCheckpointError as err:
                 damaged.append(err)
                 continue
+            added = ckpt.added_fields(saved, to_dict(cfg))
+            if added and is_main_process():
+                print(
+                    f"{point.directory / str(point.step)} predates {len(added)} config fields; "
+                    "they take this run's values: "
+                    + ", ".join(f"{k}={v!r}" for k, v in added.items())
+                )
             if point.step >= cfg.run.iterations:
                 print(
                     f"run {run_dir} already has {point.step} >= "

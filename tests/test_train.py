@@ -91,6 +91,30 @@ def test_resume_continues_exactly(fake_trainer, tmp_path):
         assert ra["loss/total"] == rb["loss/total"]
 
 
+def test_a_checkpoint_older_than_a_config_field_resumes_with_the_fields_value(
+    fake_trainer, tmp_path, capsys
+):
+    """A field the code gained after a checkpoint was written (missing from the checkpoint's
+    stored config) is no mismatch: the resume takes its current value and says so. A field the
+    checkpoint has, with another value, is still refused."""
+    cfg = fake_train_config(tmp_path / "old", **{"run.iterations": 2, "run.checkpoint_every": 2})
+    run_dir = train(cfg, trainer=fake_trainer)
+    for d in (run_dir / CHECKPOINT_DIR, run_dir / "compact"):  # as if written before schedule_kl
+        meta = d / "2" / ckpt.CONFIG_ITEM / ckpt.CONFIG_FILENAME
+        saved = json.loads(meta.read_text())
+        del saved["ppo"]["schedule_kl"]
+        meta.write_text(json.dumps(saved))
+    capsys.readouterr()
+    resumed = C.apply_overrides(cfg, {"run.resume": True, "run.iterations": 3})
+    train(resumed, trainer=fake_trainer)
+    out = capsys.readouterr().out
+    assert "predates 1 config fields; they take this run's values: ppo.schedule_kl='actor'" in out
+    assert [r["iteration"] for r in read_metrics(run_dir)] == [1, 2, 3]
+    changed = C.apply_overrides(resumed, {"ppo.entropy_coef": 0.02, "run.iterations": 4})
+    with pytest.raises(ckpt.ConfigMismatchError, match="ppo.entropy_coef"):
+        train(changed, trainer=fake_trainer)
+
+
 def test_nan_stops_with_iteration_and_quantity_and_keeps_last_checkpoint(fake_trainer, tmp_path):
     cfg = fake_train_config(tmp_path / "nan", **{"run.iterations": 6})
     real = fake_trainer.compiled.get("update") or fake_trainer.compile_update(
