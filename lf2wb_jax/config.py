@@ -327,8 +327,13 @@ def _resume_base(run_dir: str, preset: str | None) -> tuple[TrainConfig, str | N
             f"--resume: {run_dir} was started from --preset {stored_preset}, not {preset}; a resume "
             "continues the run's stored config (config.json): pass only the fields to change"
         )
-    # A time budget belongs to one call, a warm start to a run's first call: neither carries over.
-    once = {"run.time_budget_min": None, "run.init_from": None}
+    # A time budget belongs to one call, a warm start to a run's first call, the progress bar and
+    # the device layout to one machine: none of them carries over (their defaults apply).
+    fresh = RunConfig()
+    once = {
+        f"run.{name}": getattr(fresh, name)
+        for name in ("time_budget_min", "init_from", "progress", "distributed", "num_devices")
+    }
     return apply_overrides(stored, once), stored_preset or preset
 
 

@@ -483,7 +483,13 @@ def test_resume_takes_its_defaults_from_the_runs_config(tmp_path):
         "paper",
         backbone="lstm",
         run_dir=str(tmp_path / "old_place"),
-        overrides={"ppo.learning_rate": 3e-4, "run.time_budget_min": 8.0, "ppo.num_envs": 64},
+        overrides={
+            "ppo.learning_rate": 3e-4,
+            "run.time_budget_min": 8.0,
+            "ppo.num_envs": 64,
+            "run.progress": False,
+            "run.log_every": 5,
+        },
     )
     C.save_config(started, tmp_path / "config.json", preset="paper")
     cfg, preset = C.parse_args(
@@ -492,6 +498,7 @@ def test_resume_takes_its_defaults_from_the_runs_config(tmp_path):
     assert preset == "paper" and cfg.run.resume and cfg.run.run_dir == str(tmp_path)
     assert cfg.backbone == "lstm" and cfg.ppo.learning_rate == 3e-4 and cfg.ppo.num_envs == 64
     assert cfg.ppo.entropy_coef == 0.02 and cfg.run.time_budget_min is None
+    assert cfg.run.progress and cfg.run.log_every == 5  # this machine's bar, the run's logging
     again, _ = C.parse_args(["--run.run-dir", str(tmp_path), "--run.resume", "--preset", "paper"])
     assert again.ppo.learning_rate == 3e-4 and again.run.resume
     with pytest.raises(ValueError, match="started from --preset paper, not tiny"):
