@@ -66,9 +66,20 @@ def test_config_mismatch_names_the_fields_and_allows_run_length_changes(tmp_path
         ckpt.ConfigMismatchError, match=r"ppo\.gamma: checkpoint=0\.99 current=0\.98"
     ):
         ckpt.restore(tmp_path, jax.eval_shape(_tree), other)
+    # A field the checkpoint predates (the code gained it later) is no mismatch: it is named by
+    # added_fields, and the resume takes its current value. One the checkpoint has is checked.
     extra = {**CONFIG, "policy": {"init_std": 1.0}}
-    with pytest.raises(ckpt.ConfigMismatchError, match="policy.init_std"):
-        ckpt.check_config(tmp_path, extra)
+    assert ckpt.check_config(tmp_path, extra) == 1
+    saved, _ = ckpt.read_config(tmp_path)
+    assert ckpt.added_fields(saved, extra) == {"policy.init_std": 1.0}
+    assert ckpt.added_fields(saved, {**extra, "run": {**CONFIG["run"], "time_budget_min": 8}}) == {
+        "policy.init_std": 1.0
+    }  # resumable run fields are never "added"
+    assert ckpt.config_differences(saved, extra) == [
+        "policy.init_std: checkpoint='<missing>' current=1.0"
+    ]
+    with pytest.raises(ckpt.ConfigMismatchError, match="ppo.gamma"):
+        ckpt.check_config(tmp_path, {**extra, "ppo": {**CONFIG["ppo"], "gamma": 0.5}})
 
 
 def test_restore_without_checkpoint_is_a_clear_error(tmp_path):
