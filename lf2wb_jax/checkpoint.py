@@ -288,9 +288,7 @@ def config_differences(
 ) -> list[str]:
     """Dotted field names whose values differ (JSON-normalised), minus the `ignore`d ones; with
     `allow_added`, also minus the fields `saved` does not have (see `added_fields`)."""
-    # A JSON round trip makes tuples and lists compare equal, as they do after a save.
-    a = flatten_config(json.loads(json.dumps(saved)))
-    b = flatten_config(json.loads(json.dumps(current)))
+    a, b = _normalised(saved), _normalised(current)
     skip = set(ignore) | (set(b) - set(a) if allow_added else set())
     return sorted(
         f"{k}: checkpoint={a.get(k, '<missing>')!r} current={b.get(k, '<missing>')!r}"
@@ -305,9 +303,14 @@ def added_fields(
     """{dotted name: current value} of the fields `current` has and `saved` lacks (minus the
     `ignore`d ones): fields the code gained after the checkpoint was written, which a resume
     takes at their current values."""
-    a = flatten_config(json.loads(json.dumps(saved)))
-    b = flatten_config(json.loads(json.dumps(current)))
+    a, b = _normalised(saved), _normalised(current)
     return {k: b[k] for k in sorted(set(b) - set(a) - set(ignore))}
+
+
+def _normalised(config: Mapping[str, Any]) -> dict[str, Any]:
+    """The flattened config after a JSON round trip (tuples and lists compare equal, as they do
+    after a save)."""
+    return flatten_config(json.loads(json.dumps(config)))
 
 
 def _restore_item(
@@ -370,14 +373,18 @@ def read_config(directory: str | Path, step: int | None = None) -> tuple[dict[st
 def check_config(directory: str | Path, current: Mapping[str, Any], step: int | None = None) -> int:
     """Raise ConfigMismatchError if checkpoint `step` (default latest) has another config; return step."""
     saved, step = read_config(directory, step)
+    check_saved_config(saved, current, f"checkpoint {directory} (step {step})")
+    return step
+
+
+def check_saved_config(saved: Mapping[str, Any], current: Mapping[str, Any], where: str) -> None:
+    """Raise ConfigMismatchError (naming `where` and the fields) if `saved` differs from `current`."""
     # A field the checkpoint predates is no conflict: the code gained it later (added_fields).
     diffs = config_differences(saved, current, allow_added=True)
     if diffs:
         raise ConfigMismatchError(
-            f"checkpoint {directory} (step {step}) was written by another config:\n  "
-            + "\n  ".join(diffs)
+            f"{where} was written by another config:\n  " + "\n  ".join(diffs)
         )
-    return step
 
 
 def restore(

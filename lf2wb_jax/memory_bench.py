@@ -704,7 +704,7 @@ def make_evaluator(
     zeroes the estimator state before that step, as an episode start does. `with_zeroed` returns
     the normal run and the one zeroed at `zero_at` together: the zeroed run starts from the normal
     run's state at the window holding `zero_at` (everything before is the same computation), which
-    saves a third (P1) to nearly half (P5) of a second full replay.
+    saves a quarter (P1) to three fifths (P2) of a second full replay.
 
     The estimator runs in windows of K with the state carried between them (no gradients), which
     equals step-by-step inference; its compilation depends only on (S, N, K), so every protocol

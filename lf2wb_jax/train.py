@@ -345,11 +345,12 @@ def _prepare_run_dir(
         damaged = []
         for i, point in enumerate(points):
             try:
-                ckpt.check_config(point.directory, to_dict(cfg), point.step)
                 saved, _ = ckpt.read_config(point.directory, point.step)
             except ckpt.DamagedCheckpointError as err:
                 damaged.append(err)
                 continue
+            where = f"checkpoint {point.directory} (step {point.step})"
+            ckpt.check_saved_config(saved, to_dict(cfg), where)
             added = ckpt.added_fields(saved, to_dict(cfg))
             if added and is_main_process():
                 print(

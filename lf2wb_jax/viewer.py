@@ -576,8 +576,11 @@ def main(args: ViewerArgs) -> None:
     """Build or load the recording, save/export it if asked, and serve it until Ctrl-C."""
     if args.replay is None:
         where = args.run_dir or "the scripted walk"
-        print(f"viewer: rolling out {args.protocol} at delta {args.delta} on {args.terrain_type} "
-              f"lanes ({where}); the first rollout compiles (about a minute on a CPU; cached after)", flush=True)  # fmt: skip
+        print(
+            f"viewer: rolling out {args.protocol} at delta {args.delta} on {args.terrain_type} "
+            f"lanes ({where}); the first rollout compiles (about a minute on a CPU; cached after)",
+            flush=True,
+        )
     rec = _cli_recording(args)
     if args.record is not None:
         print(f"recording saved to {rec.save(args.record)}")
