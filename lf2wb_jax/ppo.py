@@ -55,9 +55,9 @@ FRAME_KEYS = ("depth_frame_index", "depth_frame_blank")
 class PPOConfig:
     """PPO + estimator-loss hyperparameters (legged_gym / PIE-style defaults; K = 320 as in the paper)."""
 
-    # The paper preset's 1024 envs, not 4096: measured side by side on one GPU from the same warm start, 1024 envs
-    # (4x as many policy updates per env step) learnt faster per env step and, the two sharing
-    # the GPU, per minute (docs/training.md, docs/tables/schedules.md).
+    # The paper preset's 1024 envs, not 4096: measured side by side on one GPU from the same
+    # warm start, 1024 envs (4x as many policy updates per env step) learnt faster per env step
+    # and, the two sharing the GPU, per minute (docs/training.md, docs/tables/schedules.md).
     num_envs: int = 1024
     window_length: int = 320  # K, control steps per rollout window (6.4 s at 50 Hz)
     # 4 epochs x 16 minibatches of 64 whole windows: 64 gradient steps per 0.33 M env steps,

@@ -343,6 +343,7 @@ def _prepare_run_dir(
                 f"{run_dir / COMPACT_DIR}"
             )
         damaged = []
+        current = to_dict(cfg)
         for i, point in enumerate(points):
             try:
                 saved, _ = ckpt.read_config(point.directory, point.step)
@@ -350,8 +351,8 @@ def _prepare_run_dir(
                 damaged.append(err)
                 continue
             where = f"checkpoint {point.directory} (step {point.step})"
-            ckpt.check_saved_config(saved, to_dict(cfg), where)
-            added = ckpt.added_fields(saved, to_dict(cfg))
+            ckpt.check_saved_config(saved, current, where)
+            added = ckpt.added_fields(saved, current)
             if added and is_main_process():
                 print(
                     f"{point.directory / str(point.step)} predates {len(added)} config fields; "
