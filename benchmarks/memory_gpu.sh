@@ -14,15 +14,28 @@
 # what is left of MEMORY_GPU_BUDGET_S (default 530 s after the install), so a part that runs
 # long costs the parts after it, never the bundle. MEMORY_GPU_SIZE=tiny runs the same steps at
 # the CPU sizes (a smoke test of this script; nothing is written to docs/ then).
+# MEMORY_GPU_PARTS names the parts to run (default "notebook01 estimator notebook02"); a call
+# without notebook01 keeps its raw outputs, which notebook 02 reuses (benchmarks/gpu_combo.sh runs
+# the notebooks beside training and the timing part alone afterwards). MEMORY_GPU_NB01_S raises
+# notebook 01's own limit (360 s) where it shares the GPU.
 set -u
 OUT=${1:?usage: bash benchmarks/memory_gpu.sh OUT_DIR}
 BUDGET_S=${MEMORY_GPU_BUDGET_S:-530}
 SIZE=${MEMORY_GPU_SIZE:-full}
+PARTS=" ${MEMORY_GPU_PARTS:-notebook01 estimator notebook02} "
 RESERVE_S=15 # kept for bundling
+for part in $PARTS; do
+  case $part in notebook01 | estimator | notebook02) ;; *)
+    echo "MEMORY_GPU_PARTS: unknown part '$part' (notebook01, estimator, notebook02)" >&2
+    exit 2
+    ;;
+  esac
+done
 mkdir -p "$OUT"
 OUT=$(cd "$OUT" && pwd)
 RAW=runs/memory_gpu # raw outputs, inside the repository so the tar carries repo-relative paths
-rm -rf "$RAW" && mkdir -p "$RAW" docs/img docs/tables
+[[ $PARTS == *" notebook01 "* ]] && rm -rf "$RAW" # a fresh benchmark: no stale estimators
+mkdir -p "$RAW" docs/img docs/tables
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export LF2WB_NOTEBOOK_SIZE=$SIZE LF2WB_NOTEBOOK_OUT=$PWD/$RAW LF2WB_JAX_CACHE=/tmp/memory_gpu_jax
 EST_TABLE=docs/tables/bench_estimator_train_gpu.md
@@ -34,6 +47,7 @@ t_start=$(date +%s)
 step() { # step NAME LIMIT_S CMD...: run with min(LIMIT_S, what is left) seconds; keep going on failure
   local name=$1 limit=$2 left
   shift 2
+  [[ $PARTS == *" $name "* ]] || return 0
   left=$((BUDGET_S - RESERVE_S - ($(date +%s) - t_start)))
   ((left < limit)) && limit=$left
   if ((limit < 20)); then
@@ -56,7 +70,7 @@ step() { # step NAME LIMIT_S CMD...: run with min(LIMIT_S, what is left) seconds
 } | tee -a "$log"
 
 # 1. The memory benchmark (seeds, pauses, recall) through notebook 01: ~3.6 min (4.9 with margins).
-step notebook01 360 python notebooks/01_backbones_terrain_memory.py
+step notebook01 "${MEMORY_GPU_NB01_S:-360}" python notebooks/01_backbones_terrain_memory.py
 # 2. fwd+bwd time and memory per backbone, Transformer-XL over horizons 80-640: ~0.9 min (1.2).
 step estimator 120 python benchmarks/bench_estimator.py --size "$SIZE" --part train --out "$EST_TABLE"
 # 3. Forgetting and overload (10-60 s forward), reusing notebook 01's estimators: ~0.5 min (0.6).

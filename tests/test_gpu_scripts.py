@@ -14,7 +14,12 @@ SCRIPTS = sorted((REPO / "benchmarks").glob("*.sh"))
 
 
 def test_there_are_scripts_to_check():
-    assert {p.name for p in SCRIPTS} >= {"gpu_train.sh", "memory_gpu.sh", "gpu_session.sh"}
+    assert {p.name for p in SCRIPTS} >= {
+        "gpu_train.sh",
+        "memory_gpu.sh",
+        "gpu_session.sh",
+        "gpu_combo.sh",
+    }
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)
@@ -74,3 +79,53 @@ def test_compare_passes_an_arms_items_as_separate_arguments(tmp_path):
     assert len(trains) == 1, calls
     assert " --env.control.default-pose-hind 0 -0.75 1.3 --seed=3 " in f" {trains[0]} ", trains
     assert f"--run-dir {tmp_path / 'r' / 'hind'}" in trains[0]
+
+
+def _memory_gpu(tmp_path: Path, parts: str | None) -> tuple[subprocess.CompletedProcess, list[str]]:
+    """memory_gpu.sh from a scratch copy of the layout, with `python` stubbed to record its calls."""
+    (tmp_path / "benchmarks").mkdir(exist_ok=True)
+    script = tmp_path / "benchmarks" / "memory_gpu.sh"
+    script.write_text((REPO / "benchmarks" / "memory_gpu.sh").read_text())
+    stub = tmp_path / "bin"
+    stub.mkdir(exist_ok=True)
+    calls = tmp_path / "python_calls"
+    (stub / "python").write_text(f'#!/bin/sh\necho "$@" >> {calls}\n')
+    (stub / "python").chmod(0o755)
+    env = dict(os.environ, MEMORY_GPU_SIZE="tiny", PATH=f"{stub}{os.pathsep}{os.environ['PATH']}")
+    env.pop("MEMORY_GPU_PARTS", None)
+    if parts is not None:
+        env["MEMORY_GPU_PARTS"] = parts
+    out = subprocess.run(
+        ["bash", str(script), str(tmp_path / "out")],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    ran = [c.split()[0] for c in calls.read_text().splitlines()] if calls.exists() else []
+    return out, [c for c in ran if c != "-c"]  # without the version line's `python -c`
+
+
+def test_memory_gpu_rejects_an_unknown_part_before_running_anything(tmp_path):
+    out, ran = _memory_gpu(tmp_path, "notebook01 notebook3")
+    assert out.returncode == 2 and "unknown part 'notebook3'" in out.stderr, out.stderr
+    assert ran == [] and not (tmp_path / "out").exists()
+
+
+def test_memory_gpu_parts_run_in_order_and_keep_the_estimators_notebook02_reuses(tmp_path):
+    raw = tmp_path / "runs" / "memory_gpu"
+    raw.mkdir(parents=True)
+    (raw / "estimators.msgpack").write_text("from notebook 01")
+    out, ran = _memory_gpu(tmp_path, "notebook02 estimator")  # the order given does not matter
+    assert out.returncode == 0, out.stderr
+    assert ran == ["benchmarks/bench_estimator.py", "notebooks/02_forgetting_and_overload.py"]
+    assert (raw / "estimators.msgpack").exists()  # without notebook 01 the raw outputs stay
+    out, ran = _memory_gpu(tmp_path, None)  # the default: all three, a fresh benchmark
+    assert out.returncode == 0, out.stderr
+    assert ran[-3:] == [
+        "notebooks/01_backbones_terrain_memory.py",
+        "benchmarks/bench_estimator.py",
+        "notebooks/02_forgetting_and_overload.py",
+    ]
+    assert not (raw / "estimators.msgpack").exists()
