@@ -9,10 +9,10 @@
 # OUT_DIR/train: gpu_train.sh's files (the run's tarball parts, device.txt);
 # OUT_DIR/memory: memory_gpu.sh's three files for the notebooks; OUT_DIR/estimator: the same for
 # the cost table (its tarball holds docs/tables/bench_estimator_train_gpu.md). Budgets:
-# COMBO_BUDGET_S (default 540) is the whole call, the install included; the notebooks get what is left
-# of it less COMBO_ESTIMATOR_S (default 100) for the cost table. The two processes time-share the
-# GPU, so the training run's iteration times and the notebooks' stage seconds are measured under
-# contention (both logs say so); the memory benchmark's figures (RMSE, success) do not depend on it.
+# COMBO_BUDGET_S (default 540) is the whole call, the install included; the notebooks get what is
+# left of it less COMBO_ESTIMATOR_S (default 100) for the cost table. The two processes time-share
+# the GPU, so the training run's iteration times and the notebooks' stage seconds are measured
+# under contention (not figures to quote); the memory benchmark's RMSEs do not depend on it.
 # PRESET=tiny MEMORY_GPU_SIZE=tiny checks this script on a CPU.
 set -u
 OUT=${1:?usage: bash benchmarks/gpu_combo.sh OUT_DIR TRAIN_MIN [TRAIN_ARGS]}
