@@ -89,6 +89,7 @@ def _memory_gpu(tmp_path: Path, parts: str | None) -> tuple[subprocess.Completed
     stub = tmp_path / "bin"
     stub.mkdir(exist_ok=True)
     calls = tmp_path / "python_calls"
+    calls.unlink(missing_ok=True)  # this call's python runs only
     (stub / "python").write_text(f'#!/bin/sh\necho "$@" >> {calls}\n')
     (stub / "python").chmod(0o755)
     env = dict(os.environ, MEMORY_GPU_SIZE="tiny", PATH=f"{stub}{os.pathsep}{os.environ['PATH']}")
@@ -123,7 +124,7 @@ def test_memory_gpu_parts_run_in_order_and_keep_the_estimators_notebook02_reuses
     assert (raw / "estimators.msgpack").exists()  # without notebook 01 the raw outputs stay
     out, ran = _memory_gpu(tmp_path, None)  # the default: all three, a fresh benchmark
     assert out.returncode == 0, out.stderr
-    assert ran[-3:] == [
+    assert ran == [
         "notebooks/01_backbones_terrain_memory.py",
         "benchmarks/bench_estimator.py",
         "notebooks/02_forgetting_and_overload.py",
