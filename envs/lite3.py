@@ -640,6 +640,7 @@ class Lite3Env(Env):
         info["final_obs"] = _without_depth(obs)
         metrics = {f"reward/{k}": v for k, v in terms.items()}
         metrics.update(
+            reward_clipped=rewards.clipped_to_zero(terms, cfg.rewards),
             forward_progress=fwd,
             backward_progress=bwd,
             backward_collisions=bwd_coll.astype(jnp.float32),
@@ -793,6 +794,7 @@ class Lite3Env(Env):
             "backward_collisions",
             "termination_cause",
             "body_collisions",
+            "reward_clipped",
         ):
             m[k] = jnp.float32(0.0)
         return m

@@ -144,11 +144,26 @@ def term_values(x: RewardInputs, cfg: RewardConfig) -> dict[str, jax.Array]:
     return {k: jnp.asarray(v, jnp.float32) for k, v in values.items()}
 
 
+def _alive_total(scaled: dict[str, jax.Array]) -> jax.Array:
+    return sum(v for k, v in scaled.items() if k != "termination")
+
+
 def compute_reward(x: RewardInputs, cfg: RewardConfig) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The step reward [] and each term's scaled contribution (`scale * value * dt`) by name."""
     values = term_values(x, cfg)
     scaled = {k: getattr(cfg, k) * v * x.dt for k, v in values.items()}
-    alive = sum(v for k, v in scaled.items() if k != "termination")
+    alive = _alive_total(scaled)
     if cfg.only_positive_rewards:
         alive = jnp.maximum(alive, 0.0)
     return jnp.asarray(alive + scaled["termination"], jnp.float32), scaled
+
+
+def clipped_to_zero(scaled: dict[str, jax.Array], cfg: RewardConfig) -> jax.Array:
+    """1.0 [] where `only_positive_rewards` replaced a negative alive total by 0 (no signal), else 0.
+
+    `scaled` is `compute_reward`'s second output. Its mean over a window is the share of steps
+    whose penalties outweighed what the task paid: the number that told session 6 exploration
+    noise was hiding the tracking reward (89% at std 0.84 on random actions).
+    """
+    negative = _alive_total(scaled) < 0.0
+    return jnp.asarray(negative & cfg.only_positive_rewards, jnp.float32)

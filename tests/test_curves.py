@@ -36,6 +36,8 @@ def test_overlay_and_command_line(tmp_path, capsys):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     curves.main([str(tmp_path / "a"), "--terms", str(tmp_path / "t.png")])
     assert (tmp_path / "a" / "curves.png").is_file() and (tmp_path / "t.png").is_file()
+    clipped = [{**r, "env/reward/x": -0.01, "env/reward_clipped": 0.4} for r in _rows(3)]
+    assert curves.plot_reward_terms(clipped, tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
     curves.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "ab.png")])
     assert (tmp_path / "ab.png").is_file()
     with pytest.raises(SystemExit):  # an overlay needs its own --out

@@ -129,8 +129,19 @@ def test_smoke_shapes_no_nan(tiny_env_batch, fresh):
     env, b = tiny_env_batch.env, tiny_env_batch.batch
     s = tiny_env_batch.reset(jax.random.PRNGKey(1))
     rng = np.random.default_rng(0)
+    clipped_steps = 0
     for _ in range(50):
         s = tiny_env_batch.step(s, jnp.asarray(rng.uniform(-0.3, 0.3, (b, 12)), jnp.float32))
+        # `reward_clipped` flags exactly the steps whose reward lost its alive part to the clip.
+        m = {k: np.asarray(v, np.float64) for k, v in s.metrics.items()}
+        total = sum(m[f"reward/{t}"] for t in rewards.TERMS)
+        clipped = m["reward_clipped"] > 0.5
+        np.testing.assert_allclose(
+            np.asarray(s.reward), np.where(clipped, m["reward/termination"], total), atol=1e-6
+        )
+        assert np.all(clipped == (total - m["reward/termination"] < 0))
+        clipped_steps += int(clipped.sum())
+    assert 0 < clipped_steps < 50 * b  # both kinds occur under this noise
     cam, hm = env.cfg.camera, (25, 11)
     shapes = jax.tree.map(lambda x: x.shape, s.obs)
     assert shapes == {

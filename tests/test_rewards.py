@@ -83,6 +83,10 @@ def test_alive_steps_never_score_below_zero_and_termination_always_costs():
     )
     alive, terms = rewards.compute_reward(_inputs(**bad), cfg)
     assert float(alive) == 0.0 and sum(float(v) for v in terms.values()) < 0.0
+    assert float(rewards.clipped_to_zero(terms, cfg)) == 1.0  # ...which the metric reports
+    unclipped = dataclasses.replace(cfg, only_positive_rewards=False)
+    assert float(rewards.clipped_to_zero(terms, unclipped)) == 0.0
+    assert float(rewards.clipped_to_zero(rewards.compute_reward(_inputs(), cfg)[1], cfg)) == 0.0
     # ...and the termination penalty comes after the clip, so terminating is strictly worse.
     dead, terms = rewards.compute_reward(_inputs(terminated=True, **bad), cfg)
     np.testing.assert_allclose(float(dead), cfg.termination * DT, rtol=1e-6)
