@@ -43,6 +43,10 @@ class ActorCriticConfig:
     critic_hidden: tuple[int, ...] = (512, 256, 128)
     num_actions: int = 12
     init_std: float = 1.0  # in action units (joint-target offsets / action_scale)
+    # Floor of the std, in action units (Brax PPO floors its softplus scale at 1e-3): the learned
+    # log-std is otherwise unbounded below, and a collapsing std sends log-probabilities, the
+    # ratio and the KL that drives the adaptive learning rate to +-inf. 0 turns the floor off.
+    min_std: float = 0.01
     activation: str = "elu"
 
     def __post_init__(self) -> None:
@@ -54,6 +58,11 @@ class ActorCriticConfig:
             raise ValueError(f"ActorCriticConfig.num_actions must be > 0, got {self.num_actions!r}")
         if not self.init_std > 0:
             raise ValueError(f"ActorCriticConfig.init_std must be > 0, got {self.init_std!r}")
+        if not 0 <= self.min_std < self.init_std:
+            raise ValueError(
+                f"ActorCriticConfig.min_std must be in [0, init_std = {self.init_std}), "
+                f"got {self.min_std!r}"
+            )
         if self.activation not in _ACTIVATIONS:
             raise ValueError(
                 f"ActorCriticConfig.activation must be one of {tuple(_ACTIVATIONS)}, "
@@ -104,6 +113,8 @@ class Actor(nn.Module):
         log_std = self.param(
             "log_std", nn.initializers.constant(math.log(c.init_std)), (c.num_actions,)
         )
+        if c.min_std > 0:  # below the floor the parameter gets no gradient and the std stays there
+            log_std = jnp.maximum(log_std, math.log(c.min_std))
         return mean, log_std
 
 

@@ -4,6 +4,7 @@ age used, privileged never read, overfits a fixed batch) and the actor-critic.""
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -14,6 +15,7 @@ import pytest
 from envs.elevation import MapConfig, map_shape
 from networks.actor_critic import (
     ActorCritic,
+    ActorCriticConfig,
     critic_extras,
     gaussian_entropy,
     gaussian_log_prob,
@@ -199,6 +201,12 @@ def test_estimator_config_validation_names_the_field(kwargs, field):
         EstimatorConfig(**kwargs)
 
 
+@pytest.mark.parametrize("min_std", [-0.1, 1.0, 2.0])
+def test_actor_std_floor_must_lie_below_the_initial_std(min_std):
+    with pytest.raises(ValueError, match="min_std"):
+        ActorCriticConfig(min_std=min_std)
+
+
 def test_actor_critic_shapes_and_gaussian():
     ac = ActorCritic(tiny_ac_config())
     obs = _random_obs(jax.random.key(4), (5,))
@@ -231,3 +239,18 @@ def test_actor_critic_shapes_and_gaussian():
     np.testing.assert_array_equal(log_std, log_std2)  # state-independent std
     np.testing.assert_allclose(log_p, ref, rtol=1e-5)  # against jax.scipy's normal density
     np.testing.assert_allclose(entropy, mc, rtol=2e-2)  # against a Monte-Carlo estimate
+    # The std's floor (min_std): a parameter below it reads as the floor and gets no gradient;
+    # above it the parameter is the log-std, with gradient 1.
+    floor = math.log(ac.cfg.min_std)
+    raw = params["actor"]["params"]["log_std"]
+    params["actor"]["params"]["log_std"] = raw.at[:6].set(floor - 3.0)
+    priv = obs["privileged"]
+
+    def total_log_std(p):
+        return jnp.sum(ac.actor(p, priv["map"], priv["base_vel"], obs["proprio"])[1])
+
+    _, floored = ac.actor(params, priv["map"], priv["base_vel"], obs["proprio"])
+    np.testing.assert_allclose(floored[:6], floor, rtol=1e-6)
+    np.testing.assert_array_equal(floored[6:], raw[6:])
+    grad = jax.grad(total_log_std)(params)["actor"]["params"]["log_std"]
+    np.testing.assert_array_equal(grad, [0.0] * 6 + [1.0] * 6)
