@@ -44,8 +44,9 @@ class ActorCriticConfig:
     num_actions: int = 12
     init_std: float = 1.0  # in action units (joint-target offsets / action_scale)
     # Floor of the std, in action units (Brax PPO floors its softplus scale at 1e-3): the learned
-    # log-std is otherwise unbounded below, and a collapsing std sends log-probabilities, the
-    # ratio and the KL that drives the adaptive learning rate to +-inf. 0 turns the floor off.
+    # log-std is otherwise unbounded below, and as the std shrinks the same action error gives
+    # ever larger log-probabilities, ratios and KL (which drives the adaptive learning rate).
+    # 0 turns the floor off.
     min_std: float = 0.01
     activation: str = "elu"
 
