@@ -71,7 +71,7 @@ def make_rollout(env: Lite3Env, n: int, steps: int, level: int) -> Any:
         s, alive, std = carry
         s = jax.vmap(env.physics_step)(s, std * jax.random.normal(key, (n, 12)))
         terms = {k: s.metrics[f"reward/{k}"] for k in rewards.TERMS}
-        raw = sum(v for k, v in terms.items() if k != "termination")
+        raw = rewards.alive_total(terms)
         out = {"alive": alive, "done": s.done > 0.5, "cause": s.info["termination_cause"]}
         # World x velocity along the lane, and the world z of the body's x axis (> 0: nose up);
         # physics_step does not auto-reset, so an ended env keeps its last pose here.

@@ -144,7 +144,8 @@ def term_values(x: RewardInputs, cfg: RewardConfig) -> dict[str, jax.Array]:
     return {k: jnp.asarray(v, jnp.float32) for k, v in values.items()}
 
 
-def _alive_total(scaled: dict[str, jax.Array]) -> jax.Array:
+def alive_total(scaled: dict[str, jax.Array]) -> jax.Array:
+    """Sum [] of every scaled term but `termination`: the step reward before the clip at 0."""
     return sum(v for k, v in scaled.items() if k != "termination")
 
 
@@ -152,7 +153,7 @@ def compute_reward(x: RewardInputs, cfg: RewardConfig) -> tuple[jax.Array, dict[
     """The step reward [] and each term's scaled contribution (`scale * value * dt`) by name."""
     values = term_values(x, cfg)
     scaled = {k: getattr(cfg, k) * v * x.dt for k, v in values.items()}
-    alive = _alive_total(scaled)
+    alive = alive_total(scaled)
     if cfg.only_positive_rewards:
         alive = jnp.maximum(alive, 0.0)
     return jnp.asarray(alive + scaled["termination"], jnp.float32), scaled
@@ -165,5 +166,5 @@ def clipped_to_zero(scaled: dict[str, jax.Array], cfg: RewardConfig) -> jax.Arra
     whose penalties outweighed what the task paid: the number that told session 6 exploration
     noise was hiding the tracking reward (89% at std 0.84 on random actions).
     """
-    negative = _alive_total(scaled) < 0.0
+    negative = alive_total(scaled) < 0.0
     return jnp.asarray(negative & cfg.only_positive_rewards, jnp.float32)
