@@ -80,6 +80,10 @@ class BenchConfig:
     terrain_types: tuple[str, ...] = TRAIN_TERRAIN_TYPES
     train_lanes: int = 512  # distinct pre-rendered training episodes
     train_delta_range: tuple[float, float] = (0.1, 1.0)  # uniform; covers every test delta
+    # The protocol whose schedule the training walks follow. P1 (10 s -> 10 s) is the env's
+    # episode, what the trainer's estimator sees; a longer one (P3, P5) asks the estimator to
+    # recall ground seen further back, an ablation of what the training walks teach.
+    train_walk_protocol: str = "P1"
     rows: int = 64  # parallel streams (the trainer's environments) per seed
     window: int = 320  # K (the trainer's window length)
     updates: int = 600  # windows trained per backbone and seed = Adam steps
@@ -123,6 +127,10 @@ class BenchConfig:
             raise ValueError("BenchConfig.backbones is empty")
         P.get_protocols(self.protocols)  # raises on an unknown name
         P.get_protocols([self.pause_protocol])
+        try:
+            P.get_protocols([self.train_walk_protocol])
+        except ValueError as err:
+            raise ValueError(f"BenchConfig.train_walk_protocol: {err}") from None
         P.parse_deltas(self.deltas)
         for t in self.terrain_types:
             if t not in terrain_lib.TERRAIN_TYPES:
@@ -162,8 +170,10 @@ class BenchConfig:
         return [scale_protocol(base.with_pause(float(s)), self.time_scale) for s in self.pauses]
 
     def train_protocol(self) -> P.Protocol:
-        """The training episode: P1's schedule (the env's 10 s -> 10 s), scaled."""
-        return scale_protocol(P.PROTOCOLS["P1"], self.time_scale)
+        """The training episode: `train_walk_protocol`'s schedule (P1: the env's 10 s -> 10 s),
+        scaled by `time_scale`."""
+        (base,) = P.get_protocols([self.train_walk_protocol], p5_backward_s=self.p5_backward_s)
+        return scale_protocol(base, self.time_scale)
 
     def training_seeds(self) -> tuple[int, ...]:
         """The training seeds of every backbone."""
@@ -894,7 +904,7 @@ def train_lanes_for(cfg: BenchConfig) -> Lanes:
 
 
 def render_training_data(cfg: BenchConfig) -> scripted.Episode:
-    """The rendered training episodes [train_lanes, T, ...] (P1's schedule)."""
+    """The rendered training episodes [train_lanes, T, ...] (`cfg.train_protocol()`'s schedule)."""
     sched = cfg.train_protocol().schedule(cfg.walk.dt)
     key = jax.random.PRNGKey(cfg.seed + 1)
     return render_episodes(train_lanes_for(cfg), sched, cfg.walk, key, cfg.render_batch)
@@ -1389,14 +1399,22 @@ def _config_from_args(args: argparse.Namespace, size: str) -> BenchConfig:
                  "pause_protocol"):  # fmt: skip
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
+    if args.train_protocol is not None:
+        try:
+            (train,) = P.get_protocols([args.train_protocol])  # 'p3' is P3
+        except ValueError as err:
+            raise ValueError(f"--train-protocol: {err}") from None
+        overrides["train_walk_protocol"] = train.name
     cfg = dataclasses.replace(cfg, **overrides)
-    for p in cfg.protocol_list() + cfg.pause_list():  # unknown names and long lanes fail here
+    for p in (
+        cfg.protocol_list() + cfg.pause_list() + [cfg.train_protocol()]
+    ):  # unknown names and long lanes fail here
         terrain_lib.check_lane_fits(cfg.terrain, p.forward_s, cfg.walk.command.forward_speed[1])
     return cfg
 
 
-def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
-    """Command line: run the benchmark and write its outputs."""
+def make_parser() -> argparse.ArgumentParser:
+    """The benchmark's command line (`python -m lf2wb_jax.memory_bench --help`)."""
     ap = argparse.ArgumentParser(
         prog="python -m lf2wb_jax.memory_bench", description=__doc__.split("\n")[0]
     )
@@ -1431,13 +1449,23 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
         "--train-lanes", type=int, default=None, help="pre-rendered training walks (full: 512)"
     )
     ap.add_argument("--rows", type=int, default=None, help="training streams per seed")
+    ap.add_argument(
+        "--train-protocol",
+        default=None,
+        help="protocol whose schedule the training walks follow (default P1, the env's episode)",
+    )
     ap.add_argument("--seed", type=int, default=None, help="first training seed (default 0)")
     ap.add_argument(
         "--retrain",
         action="store_true",
         help="train even where OUT_DIR/trained/ holds estimators trained with the same settings",
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
+    """Command line: run the benchmark and write its outputs."""
+    args = make_parser().parse_args(argv)
     size = args.size or default_size()
     try:  # a bad option is one line and exit code 2, before anything is compiled
         cfg = _config_from_args(args, size)

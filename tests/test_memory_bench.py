@@ -392,6 +392,7 @@ def test_memory_bench_bad_input_is_a_clear_error(capsys):
         (["--deltas", "abc"], "deltas must be numbers"),
         (["--seeds", "0"], "BenchConfig.seeds"),
         (["--pauses", "0,five"], "--pauses"),
+        (["--train-protocol", "P8"], "--train-protocol: unknown protocol 'P8'"),
     ):
         with pytest.raises(SystemExit) as exit_:
             mb.main(["--size", "tiny", *args])
@@ -411,6 +412,8 @@ def test_memory_bench_bad_input_is_a_clear_error(capsys):
         mb.tiny_config(pauses=(0.0, -5.0))
     with pytest.raises(ValueError, match="unknown protocol 'P7'"):
         mb.tiny_config(pause_protocol="P7")
+    with pytest.raises(ValueError, match="BenchConfig.train_walk_protocol: unknown protocol 'P0'"):
+        mb.tiny_config(train_walk_protocol="P0")
     with pytest.raises(ValueError, match="pause_s"):
         P.Protocol("P1", 10.0, 10.0, pause_s=-1.0)
 
@@ -647,6 +650,36 @@ def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path):
     np.testing.assert_array_equal(back.normaliser.mean["proprio"], both.normaliser.mean["proprio"])
     assert mb.load_trained(path, dataclasses.replace(cfg, seeds=2, updates=3), "deltanet") is None
     assert mb.load_trained(path, dataclasses.replace(cfg, seeds=2), "lstm") is None
+
+
+def test_training_walks_follow_the_chosen_protocol():
+    """--train-protocol P3 trains on P3's walks (twice P1's forward and backward phases, scaled):
+    the switch and the length move, the lanes and the walk's first steps stay, the key changes."""
+    from lf2wb_jax import memory_bench as mb
+
+    p1 = mb.tiny_config(train_lanes=2)
+    args = mb.make_parser().parse_args(["--train-protocol", "p3", "--train-lanes", "2"])
+    p3 = mb._config_from_args(args, "tiny")
+    assert p3 == dataclasses.replace(p1, train_walk_protocol="P3")
+    dt = p1.walk.dt
+    s1, s3 = (c.train_protocol().schedule(dt) for c in (p1, p3))
+    assert (s3.forward_steps, s3.backward_steps) == (2 * s1.forward_steps, 2 * s1.backward_steps)
+    e1, e3 = mb.render_training_data(p1), mb.render_training_data(p3)
+    assert e1.proprio.shape[1] == s1.total_steps and e3.proprio.shape[1] == s3.total_steps
+    for ep, s in ((e1, s1), (e3, s3)):
+        want = np.arange(s.total_steps) >= s.forward_steps
+        np.testing.assert_array_equal(
+            np.asarray(ep.pose.phase), np.broadcast_to(want, (2, want.size))
+        )
+    # The same lanes and walk key: until P1 turns back the two walks are one walk.
+    n = s1.forward_steps
+    np.testing.assert_allclose(
+        np.asarray(e3.pose.pos[:, :n]), np.asarray(e1.pose.pos[:, :n]), atol=1e-5
+    )
+    # Going forward twice as long reaches further: ground P3 must recall lies further back.
+    x1, x3 = (np.asarray(ep.pose.pos[:, :, 0]) for ep in (e1, e3))
+    assert np.all(x3[:, s3.forward_steps - 1] > x1[:, s1.forward_steps - 1] + 0.2)
+    assert mb.training_key(p1, "deltanet") != mb.training_key(p3, "deltanet")
 
 
 def test_training_loss_is_the_trainers_squared_norms_on_a_clipped_map():
