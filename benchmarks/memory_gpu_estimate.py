@@ -115,9 +115,10 @@ def memory_bench_rows(kinds: list[str]) -> list[dict]:
         rows.append(_measure(f"render: {what}, {n} lanes x {steps} steps", lambda a=args, s=static:
                              mb._render.lower(*a, **s), calls, loops))  # fmt: skip
 
+    train_steps = cfg.train_protocol().schedule(dt).total_steps
     data = jax.eval_shape(
-        functools.partial(mb._render, **render(cfg.train_lanes, 1000, cfg.render_batch)[1]),
-        *render(cfg.train_lanes, 1000, cfg.render_batch)[0],
+        functools.partial(mb._render, **render(cfg.train_lanes, train_steps, cfg.render_batch)[1]),
+        *render(cfg.train_lanes, train_steps, cfg.render_batch)[0],
     )
     norm = jax.eval_shape(mb.proprio_normaliser, data)
     eval_ep = jax.eval_shape(
@@ -138,7 +139,7 @@ def memory_bench_rows(kinds: list[str]) -> list[dict]:
         params, opt_state, state, s_ids, offsets = jax.eval_shape(
             lambda d, n, e=est: mb.init_training(e, cfg, d, n), data, norm
         )
-        step = mb.make_train_step(est, cfg, 1000)
+        step = mb.make_train_step(est, cfg, train_steps)
         u = jax.ShapeDtypeStruct((), jnp.int32)
         loops = 4 * cfg.window * est.cfg.backbone.lstm_layers if kind == "lstm" else 0
         rows.append(_measure(

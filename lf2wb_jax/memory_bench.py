@@ -4,8 +4,8 @@ Supervised, no RL, no physics. A scripted walk (`scripted.py`) goes forward then
 lane while the env's own sensor code produces depth, proprio and the true elevation map. Each
 backbone's estimator (identical CNN, proprio MLP and heads; only the sequence model differs, with
 parameter counts matched by `networks.backbones`) is trained as the trainer trains it:
-- `rows` parallel streams of back-to-back P1-length episodes (10 s forward, 10 s backward), each
-  stream starting at a random offset so episode starts fall anywhere inside a window;
+- `rows` parallel streams of back-to-back episodes on `train_walk_protocol`'s schedule (default
+  P1: 10 s forward, 10 s backward, the env's episode), each stream starting at a random offset so episode starts fall anywhere inside a window;
 - windows of K steps; the state is carried from window to window with stop_gradient and zeroed
   at every episode start; one Adam step per window on the trainer's estimator loss,
   lambda_m |m_hat - m|^2 + lambda_v |v_hat - v|^2 (squared norms averaged over steps, the map
@@ -128,9 +128,11 @@ class BenchConfig:
         P.get_protocols(self.protocols)  # raises on an unknown name
         P.get_protocols([self.pause_protocol])
         try:
-            P.get_protocols([self.train_walk_protocol])
+            (train,) = P.get_protocols([self.train_walk_protocol])
         except ValueError as err:
             raise ValueError(f"BenchConfig.train_walk_protocol: {err}") from None
+        # 'p3' is P3: one spelling, so the training key (and a saved estimator) matches either.
+        object.__setattr__(self, "train_walk_protocol", train.name)
         P.parse_deltas(self.deltas)
         for t in self.terrain_types:
             if t not in terrain_lib.TERRAIN_TYPES:
@@ -174,6 +176,17 @@ class BenchConfig:
         scaled by `time_scale`."""
         (base,) = P.get_protocols([self.train_walk_protocol], p5_backward_s=self.p5_backward_s)
         return scale_protocol(base, self.time_scale)
+
+    def walk_protocols(self) -> list[P.Protocol]:
+        """Every protocol a walk of this run follows: the evaluated ones, the paused ones and the
+        training episode's (scaled)."""
+        return self.protocol_list() + self.pause_list() + [self.train_protocol()]
+
+    def check_lanes(self) -> None:
+        """Raise ValueError (naming lane_length) if a lane cannot hold every walk's forward phase."""
+        speed = self.walk.command.forward_speed[1]
+        for p in self.walk_protocols():
+            terrain_lib.check_lane_fits(self.terrain, p.forward_s, speed)
 
     def training_seeds(self) -> tuple[int, ...]:
         """The training seeds of every backbone."""
@@ -630,6 +643,9 @@ def train_backbone(
 def training_key(cfg: BenchConfig, kind: str) -> str:
     """What a trained estimator depends on (every setting but the evaluation's), as JSON."""
     fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _EVAL_ONLY_FIELDS}
+    # The training walk's resolved durations: P5's backward time is an evaluation field except
+    # where P5 is also the training walk.
+    fields["train_schedule"] = dataclasses.asdict(cfg.train_protocol())
     return json.dumps({"kind": kind, **fields}, sort_keys=True, default=str)
 
 
@@ -974,8 +990,7 @@ def run_benchmark(
     timings: dict[str, float] = {}
     dt = cfg.walk.dt
     protocols, pauses = cfg.protocol_list(), cfg.pause_list()
-    for p in protocols + pauses:
-        terrain_lib.check_lane_fits(cfg.terrain, p.forward_s, cfg.walk.command.forward_speed[1])
+    cfg.check_lanes()  # before any compile or render
     trained = get_trained(cfg, cfg.backbones, trained_dir, log, timings, reuse)
 
     every = cfg.walk.camera.update_every
@@ -1406,10 +1421,7 @@ def _config_from_args(args: argparse.Namespace, size: str) -> BenchConfig:
             raise ValueError(f"--train-protocol: {err}") from None
         overrides["train_walk_protocol"] = train.name
     cfg = dataclasses.replace(cfg, **overrides)
-    for p in (
-        cfg.protocol_list() + cfg.pause_list() + [cfg.train_protocol()]
-    ):  # unknown names and long lanes fail here
-        terrain_lib.check_lane_fits(cfg.terrain, p.forward_s, cfg.walk.command.forward_speed[1])
+    cfg.check_lanes()  # a lane too short for a walk fails here, before anything is compiled
     return cfg
 
 

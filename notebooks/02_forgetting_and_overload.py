@@ -23,8 +23,9 @@
 # | Gated DeltaNet | $S_t = \alpha_t S_{t-1}(I - \beta_t k_t k_t^\top) + \beta_t v_t k_t^\top$ | **forgetting**: the decay $\alpha_t < 1$ fades old entries, so terrain seen long ago is lost |
 # | DeltaNet | $S_t = S_{t-1}(I - \beta_t k_t k_t^\top) + \beta_t v_t k_t^\top$ | neither by construction: a write first *removes* what the key held |
 #
-# The experiment: train each estimator on the benchmark's 10 s → 10 s episodes, then walk
-# forward for 10, 20, 30 and 60 s over the same lanes and back for as long, and measure the
+# The experiment: train each estimator on the benchmark's training walks (10 s → 10 s, the env's
+# episode, unless `train_walk_protocol` says otherwise), then walk forward for 10, 20, 30 and
+# 60 s over the same lanes and back for as long, and measure the
 # elevation-map error of the backward phase against **how long ago the terrain under the robot
 # was seen**. Forgetting shows as error that grows with age; overload as error that is high even
 # for recently seen terrain and grows with the forward duration.

@@ -680,6 +680,23 @@ def test_training_walks_follow_the_chosen_protocol():
     x1, x3 = (np.asarray(ep.pose.pos[:, :, 0]) for ep in (e1, e3))
     assert np.all(x3[:, s3.forward_steps - 1] > x1[:, s1.forward_steps - 1] + 0.2)
     assert mb.training_key(p1, "deltanet") != mb.training_key(p3, "deltanet")
+    # One spelling in the config itself, so a library caller's 'p3' reuses the CLI's estimators.
+    assert mb.tiny_config(train_lanes=2, train_walk_protocol="p3") == p3
+    # P5's backward time is an evaluation setting unless P5 is the training walk.
+    p5 = dataclasses.replace(p1, train_walk_protocol="P5")
+    assert mb.training_key(p1, "deltanet") == mb.training_key(
+        dataclasses.replace(p1, p5_backward_s=20.0), "deltanet"
+    )
+    assert mb.training_key(p5, "deltanet") != mb.training_key(
+        dataclasses.replace(p5, p5_backward_s=20.0), "deltanet"
+    )
+    # A lane too short for the training walk fails before anything renders, whatever is evaluated.
+    short = dataclasses.replace(p1.terrain, lane_length=4.5, protocol_forward_s=1.0)  # P1 fits
+    dataclasses.replace(p1, terrain=short, protocols=("P1",), pauses=()).check_lanes()
+    with pytest.raises(ValueError, match="lane_length"):
+        mb.run_benchmark(
+            dataclasses.replace(p5, terrain=short, protocols=("P1",), pauses=()), lambda s: None
+        )
 
 
 def test_training_loss_is_the_trainers_squared_norms_on_a_clipped_map():
