@@ -102,10 +102,10 @@ def memory_bench_rows(kinds: list[str]) -> list[dict]:
                       resolution=float(lanes.resolution), batch=batch)  # fmt: skip
         return args, static
 
+    train_steps = cfg.train_protocol().schedule(dt).total_steps
     # The walk's filters are scans over the episode (3 per lane batch), the rest is vectorised.
     for n, steps, batch, calls, what in (
-        (cfg.train_lanes, cfg.train_protocol().schedule(dt).total_steps, cfg.render_batch, 1,
-         "training walks"),
+        (cfg.train_lanes, train_steps, cfg.render_batch, 1, "training walks"),
         (cfg.eval_lanes, longest, cfg.render_batch, len(protocols) * len(cfg.deltas),
          "evaluation walks, every cell"),
         (cfg.eval_lanes, 6000, 8, 4, "notebook 02's walks (10-60 s forward)"),
@@ -115,11 +115,8 @@ def memory_bench_rows(kinds: list[str]) -> list[dict]:
         rows.append(_measure(f"render: {what}, {n} lanes x {steps} steps", lambda a=args, s=static:
                              mb._render.lower(*a, **s), calls, loops))  # fmt: skip
 
-    train_steps = cfg.train_protocol().schedule(dt).total_steps
-    data = jax.eval_shape(
-        functools.partial(mb._render, **render(cfg.train_lanes, train_steps, cfg.render_batch)[1]),
-        *render(cfg.train_lanes, train_steps, cfg.render_batch)[0],
-    )
+    train_args, train_static = render(cfg.train_lanes, train_steps, cfg.render_batch)
+    data = jax.eval_shape(functools.partial(mb._render, **train_static), *train_args)
     norm = jax.eval_shape(mb.proprio_normaliser, data)
     eval_ep = jax.eval_shape(
         functools.partial(mb._render, **render(cfg.eval_lanes, longest, cfg.render_batch)[1]),

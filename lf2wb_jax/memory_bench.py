@@ -5,7 +5,8 @@ lane while the env's own sensor code produces depth, proprio and the true elevat
 backbone's estimator (identical CNN, proprio MLP and heads; only the sequence model differs, with
 parameter counts matched by `networks.backbones`) is trained as the trainer trains it:
 - `rows` parallel streams of back-to-back episodes on `train_walk_protocol`'s schedule (default
-  P1: 10 s forward, 10 s backward, the env's episode), each stream starting at a random offset so episode starts fall anywhere inside a window;
+  P1: 10 s forward, 10 s backward, the env's episode), each stream starting at a random offset
+  so episode starts fall anywhere inside a window;
 - windows of K steps; the state is carried from window to window with stop_gradient and zeroed
   at every episode start; one Adam step per window on the trainer's estimator loss,
   lambda_m |m_hat - m|^2 + lambda_v |v_hat - v|^2 (squared norms averaged over steps, the map
@@ -1415,11 +1416,11 @@ def _config_from_args(args: argparse.Namespace, size: str) -> BenchConfig:
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     if args.train_protocol is not None:
-        try:
-            (train,) = P.get_protocols([args.train_protocol])  # 'p3' is P3
+        try:  # the option's own name in the error; BenchConfig spells the name ('p3' is P3)
+            P.get_protocols([args.train_protocol])
         except ValueError as err:
             raise ValueError(f"--train-protocol: {err}") from None
-        overrides["train_walk_protocol"] = train.name
+        overrides["train_walk_protocol"] = args.train_protocol
     cfg = dataclasses.replace(cfg, **overrides)
     cfg.check_lanes()  # a lane too short for a walk fails here, before anything is compiled
     return cfg
