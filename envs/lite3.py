@@ -2,7 +2,8 @@
 
 One episode: the robot starts on the pad of its curriculum lane facing +x, is commanded forward
 at a sampled speed for `t_forward` seconds, then backward along the same lane for `t_backward`
-seconds, heading held at the lane direction. Physics 5 ms x 4 substeps with explicit PD control,
+seconds (or phase lengths drawn per episode up to `t_forward_max` / `t_backward_max`), heading
+held at the lane direction. Physics 5 ms x 4 substeps with explicit PD control,
 50 Hz actions. See docs/env.md for the observation layout, rewards, termination and randomisation.
 """
 
@@ -72,6 +73,13 @@ class CommandConfig:
     # independently, a third of the episodes sent it further back than it came, some onto the
     # neighbouring lane's end that no camera ever saw).
     backward_within_forward: bool = True
+    # Per-episode phase lengths: when set, each episode's forward phase lasts U(t_forward,
+    # t_forward_max) s and its backward phase U(t_backward, t_backward_max) s, in whole control
+    # steps. The paper trains on 10 s -> 10 s only and tests 20-30 s phases (P2-P5); an estimator
+    # trained on P3's 20 s walks did better on P5 with its memory zeroed as well as kept (session
+    # 17, docs/memory.md), so phases as long as the tests' are the option to train with.
+    t_forward_max: float | None = None  # s, None: every forward phase lasts t_forward
+    t_backward_max: float | None = None  # s, None: every backward phase lasts t_backward
 
     def __post_init__(self) -> None:
         _range("CommandConfig", "forward_speed", self.forward_speed)
@@ -81,11 +89,29 @@ class CommandConfig:
                 raise ValueError(f"CommandConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.t_forward + self.t_backward <= 0.0:
             raise ValueError("CommandConfig.t_forward + t_backward must be > 0")
+        for name, low in (("t_forward_max", self.t_forward), ("t_backward_max", self.t_backward)):
+            top = getattr(self, name)
+            if top is not None and not (math.isfinite(top) and top >= low):
+                raise ValueError(
+                    f"CommandConfig.{name} must be None or >= {name[:-4]} ({low} s), got {top!r}"
+                )
         if self.max_yaw_rate < 0.0 or self.heading_gain < 0.0:
             raise ValueError(
                 f"CommandConfig.heading_gain / max_yaw_rate must be >= 0, got "
                 f"{self.heading_gain}, {self.max_yaw_rate}"
             )
+
+    @property
+    def longest(self) -> tuple[float, float]:
+        """The longest (forward, backward) phase an episode can draw, s."""
+        f = self.t_forward if self.t_forward_max is None else self.t_forward_max
+        b = self.t_backward if self.t_backward_max is None else self.t_backward_max
+        return f, b
+
+    @property
+    def varied(self) -> bool:
+        """Whether phase lengths are drawn per episode (either `*_max` wider than its base)."""
+        return self.longest != (self.t_forward, self.t_backward)
 
 
 @dataclass(frozen=True)
@@ -197,7 +223,7 @@ class EnvConfig:
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
 
     def __post_init__(self) -> None:
-        check_lane_fits(self.terrain, self.command.t_forward, self.command.forward_speed[1])
+        check_lane_fits(self.terrain, self.command.longest[0], self.command.forward_speed[1])
         if self.camera.update_every < 1:
             raise ValueError(
                 f"CameraConfig.update_every must be >= 1, got {self.camera.update_every}"
@@ -213,25 +239,52 @@ class EnvConfig:
 
     @property
     def episode_steps(self) -> int:
-        """Control steps per episode (forward + backward)."""
-        return int(round((self.command.t_forward + self.command.t_backward) / self.control.dt))
+        """Control steps per episode (forward + backward; the longest one with drawn phases)."""
+        return sum(self._steps(self.command.longest))
 
     @property
     def forward_steps(self) -> int:
-        """Control steps of the forward phase."""
-        return int(round(self.command.t_forward / self.control.dt))
+        """Control steps of the forward phase (the longest one with drawn phases)."""
+        return self._steps(self.command.longest)[0]
+
+    def _steps(self, seconds: tuple[float, float]) -> tuple[int, int]:
+        return tuple(int(round(t / self.control.dt)) for t in seconds)  # type: ignore[return-value]
 
 
-def sample_speeds(k_forward: jax.Array, k_backward: jax.Array, c: CommandConfig) -> jax.Array:
+def sample_schedule(key: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """One episode's (forward steps, episode steps) [2] int32, in control steps.
+
+    Fixed phases (no `t_*_max`) need no draw; otherwise each phase is U(low, high) s rounded to
+    whole control steps (so both ends are reachable), forward and backward drawn independently.
+    """
+    c = cfg.command
+    low, high = cfg._steps((c.t_forward, c.t_backward)), cfg._steps(c.longest)
+    if not c.varied:
+        return jnp.array([low[0], low[0] + low[1]], jnp.int32)
+    n = jax.random.randint(key, (2,), jnp.array(low), jnp.array(high) + 1, jnp.int32)
+    return jnp.stack([n[0], n[0] + n[1]]).astype(jnp.int32)
+
+
+def sample_speeds(
+    k_forward: jax.Array,
+    k_backward: jax.Array,
+    c: CommandConfig,
+    durations: tuple[jax.Array, jax.Array] | None = None,
+) -> jax.Array:
     """(forward, backward) speed magnitudes [2] in m/s for one episode.
 
-    v_f ~ U(forward_speed); v_b ~ U(backward_speed) restricted to v_b * t_backward <= v_f *
-    t_forward when `backward_within_forward` (v_b = that cap if it is below the range).
+    v_f ~ U(forward_speed); v_b ~ U(backward_speed) restricted to v_b * t_b <= v_f * t_f when
+    `backward_within_forward` (v_b = that cap if it is below the range). `durations` is this
+    episode's (t_f, t_b) in s (default: the config's t_forward, t_backward).
     """
     v_f = jax.random.uniform(k_forward, (), minval=c.forward_speed[0], maxval=c.forward_speed[1])
     lo, hi = jnp.float32(c.backward_speed[0]), jnp.float32(c.backward_speed[1])
-    if c.backward_within_forward and c.t_backward > 0.0:
+    if durations is None and c.backward_within_forward and c.t_backward > 0.0:
         hi = jnp.minimum(hi, v_f * c.t_forward / c.t_backward)
+        lo = jnp.minimum(lo, hi)
+    elif durations is not None and c.backward_within_forward:
+        t_f, t_b = (jnp.asarray(t, jnp.float32) for t in durations)
+        hi = jnp.where(t_b > 0.0, jnp.minimum(hi, v_f * t_f / jnp.maximum(t_b, 1e-9)), hi)
         lo = jnp.minimum(lo, hi)
     v_b = jax.random.uniform(k_backward, (), minval=lo, maxval=hi)
     return jnp.stack([v_f, v_b]).astype(jnp.float32)
@@ -465,7 +518,13 @@ class Lite3Env(Env):
         model = self._model(params)
         data = mjx.make_data(model).replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv))
         data = mjx.kinematics(model, data)
-        speeds = sample_speeds(keys[3], keys[4], cfg.command)
+        # Drawn phase lengths take a key folded from the speeds' (not a 7th split), so fixed
+        # phases keep every other draw of a reset as it was.
+        schedule = sample_schedule(jax.random.fold_in(keys[3], 1), cfg)
+        durations = None
+        if cfg.command.varied:
+            durations = (schedule[0] * self.dt, (schedule[1] - schedule[0]) * self.dt)
+        speeds = sample_speeds(keys[3], keys[4], cfg.command, durations)
         zero4 = jnp.zeros(4)
         feet = data.site_xpos[self._foot_sites]
         foot_contact = feet[:, 2] - C.FOOT_RADIUS - height_at(self.terrain, feet[:, :2]) < 0.01
@@ -475,6 +534,7 @@ class Lite3Env(Env):
             "clock": jnp.asarray(clock, jnp.int32),
             "phase": jnp.int32(0),
             "speeds": speeds,
+            "schedule": schedule,
             "command": jnp.zeros(3),
             "heading": jnp.float32(0.0),
             "params": params,
@@ -562,7 +622,7 @@ class Lite3Env(Env):
             tilted,
             fallen,
             finite,
-            step >= cfg.episode_steps,
+            step >= info["schedule"][1],
             cfg.episode.thigh_contact_terminates,
         )
         done = terminated | truncated
@@ -599,7 +659,7 @@ class Lite3Env(Env):
         reward = jnp.where(finite, reward, terms["termination"])
 
         # Episode bookkeeping for the curriculum and the evaluation protocols.
-        phase = (step >= cfg.forward_steps).astype(jnp.int32)
+        phase = (step >= info["schedule"][0]).astype(jnp.int32)
         x = base[0]
         switching = (phase == 1) & (info["phase"] == 0)
         x_switch = jnp.where(switching, x, info["x_switch"])
@@ -770,7 +830,7 @@ class Lite3Env(Env):
             "base_vel": (rot.T @ data.qvel[:3]).astype(jnp.float32),
             "foot_contact": info["foot_contact"].astype(jnp.float32),
             "params": randomize.params_vector(info["params"], self.cfg.control.n_substeps),
-            "episode_clock": self._episode_clock(info["step"]),
+            "episode_clock": self._episode_clock(info["step"], info["schedule"]),
         }
         return {
             "proprio": proprio,
@@ -779,11 +839,13 @@ class Lite3Env(Env):
             "privileged": privileged,
         }
 
-    def _episode_clock(self, step: jax.Array) -> jax.Array:
-        """[phase, time to the switch, time left] [3]: 0/1 and fractions of each phase / episode."""
-        fwd, total = self.cfg.forward_steps, self.cfg.episode_steps
-        to_switch = jnp.clip(fwd - step, 0, None) / max(fwd, 1)
-        left = jnp.clip(total - step, 0, None) / max(total, 1)
+    def _episode_clock(self, step: jax.Array, schedule: jax.Array) -> jax.Array:
+        """[phase, time to the switch, time left] [3]: 0/1, then steps to this episode's switch
+        and end as fractions of the longest forward phase and episode (with fixed phases, of this
+        one's), so drawn phases keep one time scale for the critic."""
+        fwd, total = schedule[0], schedule[1]
+        to_switch = jnp.clip(fwd - step, 0, None) / max(self.cfg.forward_steps, 1)
+        left = jnp.clip(total - step, 0, None) / max(self.cfg.episode_steps, 1)
         return jnp.stack([(step >= fwd).astype(jnp.float32), to_switch, left]).astype(jnp.float32)
 
     def _zero_metrics(self) -> dict[str, jax.Array]:

@@ -131,8 +131,9 @@ class AutoResetWrapper(Wrapper):
         done = state.done > 0.5
         keys = jax.vmap(lambda k: jax.random.split(k, 2))(info["rng"])
         k_cur = jax.random.fold_in(keys[0, 1], 1)
-        commanded = info["speeds"] * jnp.array(
-            [env.cfg.command.t_forward, env.cfg.command.t_backward]
+        sched = info["schedule"]  # this episode's phase lengths, in control steps
+        commanded = (
+            info["speeds"] * jnp.stack([sched[:, 0], sched[:, 1] - sched[:, 0]], -1) * env.dt
         )
         frac = jnp.stack([info["forward_progress"], info["backward_progress"]], -1) / jnp.maximum(
             commanded, 1e-6

@@ -217,8 +217,13 @@ def protocol_env_config(
         protocol_forward_s=max(terrain.protocol_forward_s, protocol.forward_s),
         seed=seed,
     )
+    # A protocol's phases are its own, whatever lengths the run trained with.
     command = dataclasses.replace(
-        env_cfg.command, t_forward=protocol.forward_s, t_backward=protocol.backward_s
+        env_cfg.command,
+        t_forward=protocol.forward_s,
+        t_backward=protocol.backward_s,
+        t_forward_max=None,
+        t_backward_max=None,
     )
     episode = dataclasses.replace(env_cfg.episode, thigh_contact_terminates=True)
     return dataclasses.replace(env_cfg, terrain=terrain, command=command, episode=episode)

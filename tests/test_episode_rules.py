@@ -1,10 +1,12 @@
-"""The env's per-step rules as pure functions: touchdowns (air time), episode end, level deltas."""
+"""The env's per-step rules as pure functions: touchdowns (air time), episode end, drawn phase
+lengths, level deltas."""
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -104,6 +106,70 @@ def test_protocols_end_a_trial_on_thigh_contact_whatever_training_used():
     assert cfg.episode.thigh_contact_terminates is True
     # Nothing else of the episode changes.
     assert dataclasses.replace(cfg.episode, thigh_contact_terminates=False) == env_cfg.episode
+
+
+def _schedules(cfg: lite3.EnvConfig, n: int = 4000) -> np.ndarray:
+    keys = jax.random.split(jax.random.PRNGKey(2), n)
+    return np.asarray(jax.vmap(lambda k: lite3.sample_schedule(k, cfg))(keys))
+
+
+def test_fixed_phases_give_every_episode_the_configured_schedule():
+    cfg = lite3.EnvConfig()
+    assert not cfg.command.varied and cfg.command.longest == (10.0, 10.0)
+    sched = _schedules(cfg, 64)
+    np.testing.assert_array_equal(sched, np.broadcast_to([500, 1000], sched.shape))
+    assert (cfg.forward_steps, cfg.episode_steps) == (500, 1000)
+
+
+def test_drawn_phases_span_their_ranges_in_whole_control_steps():
+    cmd = lite3.CommandConfig(
+        t_forward=10.0, t_forward_max=30.0, t_backward=5.0, t_backward_max=30.0
+    )
+    cfg = dataclasses.replace(lite3.EnvConfig(), command=cmd)
+    assert cmd.varied and cmd.longest == (30.0, 30.0)
+    assert (cfg.forward_steps, cfg.episode_steps) == (1500, 3000)  # the longest episode
+    sched = _schedules(cfg)
+    fwd, bwd = sched[:, 0], sched[:, 1] - sched[:, 0]
+    assert sched.dtype == np.int32
+    # U(10 s, 30 s) and U(5 s, 30 s) at 50 Hz: both ends reachable, means in the middle.
+    assert fwd.min() >= 500 and fwd.max() <= 1500 and bwd.min() >= 250 and bwd.max() <= 1500
+    assert fwd.min() < 510 and fwd.max() > 1490 and bwd.min() < 260 and bwd.max() > 1490
+    assert abs(fwd.mean() - 1000) < 15 and abs(bwd.mean() - 875) < 15
+    assert abs(np.corrcoef(fwd, bwd)[0, 1]) < 0.05  # drawn independently
+    # One phase drawn, the other fixed.
+    only_b = dataclasses.replace(cfg, command=dataclasses.replace(cmd, t_forward_max=None))
+    sched = _schedules(only_b, 500)
+    assert np.all(sched[:, 0] == 500) and np.ptp(sched[:, 1]) > 500
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("t_forward_max", 5.0, "CommandConfig.t_forward_max must be None or >= t_forward"),
+        ("t_backward_max", 9.9, "CommandConfig.t_backward_max must be None or >= t_backward"),
+        ("t_backward_max", float("inf"), "CommandConfig.t_backward_max"),
+    ],
+)
+def test_a_drawn_phase_shorter_than_its_base_is_refused(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        lite3.CommandConfig(**{field: value})
+
+
+def test_the_lane_must_hold_the_longest_drawn_forward_phase():
+    terrain = dataclasses.replace(tr.TerrainConfig(), protocol_forward_s=10.0, lane_length=14.0)
+    lite3.EnvConfig(terrain=terrain)  # 10 s at 1 m/s fits a 14 m lane
+    with pytest.raises(ValueError, match="TerrainConfig.lane_length=14.0: too short for 20.0 s"):
+        lite3.EnvConfig(terrain=terrain, command=lite3.CommandConfig(t_forward_max=20.0))
+
+
+def test_protocols_fix_their_phases_whatever_training_drew():
+    cmd = lite3.CommandConfig(t_forward_max=30.0, t_backward_max=30.0)
+    env_cfg = lite3.EnvConfig(command=cmd)
+    proto = P.get_protocols("P3")[0]
+    cfg = P.protocol_env_config(env_cfg, proto, (0.2,), ("steps",), seed=7)
+    assert not cfg.command.varied
+    assert (cfg.command.t_forward, cfg.command.t_backward) == (20.0, 20.0)
+    assert (cfg.forward_steps, cfg.episode_steps) == (1000, 2000)
 
 
 @pytest.mark.parametrize("num_levels", [1, 2, 10])

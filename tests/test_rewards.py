@@ -124,6 +124,27 @@ def test_backward_distance_never_exceeds_the_forward_one(command):
         assert np.mean(old[:, 1] > old[:, 0]) > 0.25
 
 
+def test_drawn_phases_cap_the_backward_speed_by_each_episodes_own_durations():
+    cmd = CommandConfig(t_forward=5.0, t_forward_max=30.0, t_backward=5.0, t_backward_max=30.0)
+    n = 20_000
+    keys = jax.random.split(jax.random.PRNGKey(3), 3 * n).reshape(n, 3, 2)
+    t = np.asarray(jax.random.uniform(jax.random.PRNGKey(4), (n, 2), minval=5.0, maxval=30.0))
+    speeds = np.asarray(
+        jax.vmap(lambda k, d: sample_speeds(k[0], k[1], cmd, (d[0], d[1])))(keys, jnp.asarray(t))
+    )
+    v_f, v_b = speeds[:, 0], speeds[:, 1]
+    assert np.all(v_b * t[:, 1] <= v_f * t[:, 0] * (1 + 1e-5))
+    assert v_b.min() > 0.0 and v_b.max() <= cmd.backward_speed[1] + 1e-6
+    # A long forward phase before a short backward one leaves the speed its whole range.
+    free = v_f * t[:, 0] / t[:, 1] >= cmd.backward_speed[1]
+    lo, hi = cmd.backward_speed
+    assert v_b[free].min() < lo + 0.05 * (hi - lo) and v_b[free].max() > hi - 0.05 * (hi - lo)
+    # Capped by the config's nominal 5 s / 5 s instead, a third of these episodes would walk
+    # further back than they came.
+    nominal = np.asarray(jax.vmap(lambda k: sample_speeds(k[0], k[1], cmd))(keys))
+    assert np.mean(nominal[:, 1] * t[:, 1] > nominal[:, 0] * t[:, 0] * (1 + 1e-5)) > 0.2
+
+
 def test_env_resets_draw_capped_backward_commands(tiny_env_batch):
     state = tiny_env_batch.reset(jax.random.PRNGKey(7))
     cmd = tiny_env_batch.env.cfg.command
