@@ -863,21 +863,35 @@ def pooled_backward_rmse(cells: Sequence[CellResult], zeroed: bool = False) -> n
 
 class Recall(NamedTuple):
     """The recall curve: fine bins `edges` [M + 1] (m) and, per (backbone, protocol, delta),
-    (sums of squared row errors [S, M], sample counts [M]) over the backward phase."""
+    (sums of squared row errors [S, M], sample counts [M]) over the backward phase; `zeroed`
+    the same for the walks evaluated with the state zeroed at the switch (None: not evaluated)."""
 
     edges: np.ndarray
     bins: dict[tuple[str, str, float], tuple[np.ndarray, np.ndarray]]
     near: float
     far: float
+    zeroed: dict[tuple[str, str, float], tuple[np.ndarray, np.ndarray]] | None = None
+
+    def has_zeroed(self, backbone: str) -> bool:
+        """Whether the memory-zeroed curve was evaluated for `backbone`."""
+        return bool(self.zeroed) and any(k[0] == backbone for k in self.zeroed)
 
     def pooled(
-        self, backbone: str, deltas: Sequence[float] | None = None, edges: np.ndarray | None = None
+        self,
+        backbone: str,
+        deltas: Sequence[float] | None = None,
+        edges: np.ndarray | None = None,
+        zeroed: bool = False,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(RMSE per seed [S, M'], counts [M']) of one backbone over every protocol and the given
-        deltas (None: all), in `edges` (a subset of the fine edges; None: the fine ones)."""
-        keys = [k for k in self.bins if k[0] == backbone and (deltas is None or k[2] in deltas)]
-        sums = sum(self.bins[k][0] for k in keys)
-        counts = sum(self.bins[k][1] for k in keys)
+        deltas (None: all), in `edges` (a subset of the fine edges; None: the fine ones); of the
+        memory-zeroed walks where `zeroed`."""
+        if zeroed and not self.has_zeroed(backbone):
+            raise ValueError(f"Recall.pooled: no memory-zeroed curve for {backbone!r}")
+        bins = self.zeroed if zeroed else self.bins
+        keys = [k for k in bins if k[0] == backbone and (deltas is None or k[2] in deltas)]
+        sums = sum(bins[k][0] for k in keys)
+        counts = sum(bins[k][1] for k in keys)
         if edges is not None:
             at = np.searchsorted(self.edges, edges)
             if not np.allclose(self.edges[np.minimum(at, len(self.edges) - 1)], edges):
@@ -999,7 +1013,7 @@ def run_benchmark(
     near, far = camera_footprint(cfg.walk.camera, cfg.walk.body_height)
     offsets = jnp.asarray(elevation_lib.map_points(cfg.walk.map)[:, 0, 0])
     distance_fn = jax.jit(lambda x: recall_distance(x, offsets, near, far))
-    recall = Recall(recall_edges(cfg), {}, near, far)
+    recall = Recall(recall_edges(cfg), {}, near, far, {} if cfg.zeroed_reference else None)
     log(f"camera footprint along the centre line: {near:.2f} to {far:.2f} m ahead of the base")
     longest = max(p.schedule(dt).total_steps for p in protocols + pauses)
     t_render = t_eval = t_recall = 0.0
@@ -1034,10 +1048,11 @@ def run_benchmark(
                     dist = dist[:, sched.backward_start : sched.total_steps]
                 t2 = time.perf_counter()
                 t_recall += t2 - t1
-                backs = []
+                backs, zbacks = [], []
                 for tr, evaluate in zip(trained, evaluators, strict=True):
                     if zeroed:
                         rows, z = evaluate.with_zeroed(ep, sched.total_steps, sched.backward_start)
+                        zbacks.append(z[:, :, sched.backward_start :])
                     else:
                         rows, z = evaluate(ep, sched.total_steps), None
                     out.append(CellResult(tr.kind, protocol, delta, sched.backward_start,
@@ -1047,10 +1062,15 @@ def run_benchmark(
                 t3 = time.perf_counter()
                 t_eval += t3 - t2
                 if with_recall:  # one binning of the cell's distances for every backbone's seeds
-                    sums, counts = recall_bins(dist, np.concatenate(backs), recall.edges)
-                    for i, tr in enumerate(trained):
-                        part = sums[i * cfg.seeds : (i + 1) * cfg.seeds]
-                        recall.bins[(tr.kind, protocol.name, delta)] = (part, counts)
+                    # The zeroed walks' curve separates recall (what the state kept of the
+                    # forward phase) from how well the estimator does on what it sees anew.
+                    for store, rows_ in ((recall.bins, backs), (recall.zeroed, zbacks)):
+                        if not rows_:
+                            continue
+                        sums, counts = recall_bins(dist, np.concatenate(rows_), recall.edges)
+                        for i, tr in enumerate(trained):
+                            part = sums[i * cfg.seeds : (i + 1) * cfg.seeds]
+                            store[(tr.kind, protocol.name, delta)] = (part, counts)
                     t_recall += time.perf_counter() - t3
                 done[protocol, delta] = out[-len(trained) :]
                 row = "  ".join(f"{c.backbone}={c.backward_rmse:.3f}" for c in out[-len(trained) :])
@@ -1153,7 +1173,8 @@ def pause_table(pause_cells: Sequence[CellResult], backbones: Sequence[str]) -> 
 
 def recall_table(recall: Recall, cfg: BenchConfig) -> str:
     """Markdown: backward RMSE (mean ± std over seeds, all protocols and deltas) per backbone in
-    ranges of metres walked since the terrain was last in view."""
+    ranges of metres walked since the terrain was last in view; a row below each with the
+    state zeroed at the switch where that was evaluated."""
     unit = 2 * cfg.recall_bin_m
     edges = np.asarray(RECALL_SUMMARY_EDGES, np.float64) * unit
     cols = None
@@ -1161,14 +1182,16 @@ def recall_table(recall: Recall, cfg: BenchConfig) -> str:
     for b in cfg.backbones:
         if not any(k[0] == b for k in recall.bins):
             continue
-        rmse, counts = recall.pooled(b, edges=edges)
-        if cols is None:
-            cols = [i for i in range(len(counts)) if counts[i] > 0]
-            head = ["Backbone"] + [f"{edges[i]:g}-{edges[i + 1]:g} m" for i in cols]
-            lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        std = np.std(rmse, axis=0, ddof=1) if rmse.shape[0] > 1 else np.full(rmse.shape[1], np.nan)
-        vals = [_pm(float(np.mean(rmse[:, i])), float(std[i])) for i in cols]
-        lines.append("| " + " | ".join([b, *vals]) + " |")
+        for zeroed in (False, True) if recall.has_zeroed(b) else (False,):
+            rmse, counts = recall.pooled(b, edges=edges, zeroed=zeroed)
+            if cols is None:
+                cols = [i for i in range(len(counts)) if counts[i] > 0]
+                head = ["Backbone"] + [f"{edges[i]:g}-{edges[i + 1]:g} m" for i in cols]
+                lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+            n = rmse.shape[0]
+            std = np.std(rmse, axis=0, ddof=1) if n > 1 else np.full(rmse.shape[1], np.nan)
+            vals = [_pm(float(np.mean(rmse[:, i])), float(std[i])) for i in cols]
+            lines.append("| " + " | ".join([f"{b}, zeroed" if zeroed else b, *vals]) + " |")
     if cols is not None:
         lines.append("| samples (map rows) | " + " | ".join(f"{counts[i]:,}" for i in cols) + " |")
     return "\n".join(lines)
@@ -1209,7 +1232,8 @@ def plot_recall(
     path: Path, recall: Recall, backbones: Sequence[str], deltas: Sequence[float], title: str
 ) -> None:
     """Backward RMSE against metres walked since the terrain was in view: one panel for all
-    deltas, one per delta; a curve per backbone (mean over seeds, band: the seeds' std)."""
+    deltas, one per delta; a curve per backbone (mean over seeds, band: the seeds' std), dashed
+    in the same colour with the state zeroed at the switch where that was evaluated."""
     plt = _plot_setup()
     groups = [("all δ", None)] + [(f"δ={d:g}", [d]) for d in deltas]
     fig, axes = plt.subplots(
@@ -1230,6 +1254,11 @@ def plot_recall(
                 std = rmse.std(axis=0, ddof=1)
                 ax.fill_between(centres[ok], mean - std, mean + std,
                                 color=line.get_color(), alpha=0.2, lw=0)  # fmt: skip
+            if recall.has_zeroed(b):
+                z, z_counts = recall.pooled(b, ds, zeroed=True)
+                z_ok = z_counts > 0
+                ax.plot(centres[z_ok], z[:, z_ok].mean(axis=0), lw=1.0, ls="--",
+                        color=line.get_color(), label=f"{b}, zeroed")  # fmt: skip
         ax.set_title(label, fontsize=8)
         ax.set_xlabel("metres walked since in view")
         ax.grid(alpha=0.3)
@@ -1276,6 +1305,13 @@ def write_outputs(
             "zeroed error the memory removes.\n\n"
             f"{zeroed_table(cells, protocols, cfg.backbones)}\n\n"
         )
+    zeroed_recall = ""
+    if recall.zeroed:
+        zeroed_recall = (
+            " The 'zeroed' rows are the same walks with the state zeroed at the switch: the "
+            "estimator knows only what it has seen since, so the gap to the row above is what "
+            "the memory recalls at that distance, apart from how long the backward walk has been."
+        )
     md = (
         f"# Terrain-memory benchmark ({size})\n\n"
         f"Device: {device}. Backward-phase map RMSE (m, lower is better; best mean per column in "
@@ -1292,7 +1328,7 @@ def write_outputs(
         f"## Recall against distance\n\nBackward-phase RMSE of map rows whose ground was last in "
         f"the camera's view the given metres of walking ago (camera footprint {recall.near:.2f}-"
         f"{recall.far:.2f} m ahead of the base on flat ground; 0 m = in view now), all protocols "
-        f"and δ pooled.\n\n{recall_table(recall, cfg)}\n\n"
+        f"and δ pooled.{zeroed_recall}\n\n{recall_table(recall, cfg)}\n\n"
         "| Backbone | parameters | in backbone | last train map RMSE per seed (m) | train s "
         "(compiled) |\n"
         f"|---|---|---|---|---|\n{params}\n\n"
@@ -1304,16 +1340,23 @@ def write_outputs(
     with paths["recall_csv"].open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["backbone", "delta", "bin_lo_m", "bin_hi_m", "samples", "rmse_m_mean",
-                    "rmse_m_std", "rmse_m_seeds", "device"])  # fmt: skip
+                    "rmse_m_std", "rmse_m_seeds", "rmse_zeroed_m_mean", "rmse_zeroed_m_std",
+                    "rmse_zeroed_m_seeds", "device"])  # fmt: skip
         for b in cfg.backbones:
             for d in deltas:
                 rmse, counts = recall.pooled(b, [d])
+                z = recall.pooled(b, [d], zeroed=True)[0] if recall.has_zeroed(b) else None
                 for i in np.flatnonzero(counts):
-                    vals = rmse[:, i]
-                    std = np.std(vals, ddof=1) if vals.size > 1 else np.nan
-                    w.writerow([b, d, recall.edges[i], recall.edges[i + 1], counts[i],
-                                f"{vals.mean():.6f}", f"{std:.6f}",
-                                ";".join(f"{v:.6f}" for v in vals), device])  # fmt: skip
+                    cols = []
+                    for vals in (rmse[:, i], None if z is None else z[:, i]):
+                        if vals is None:  # not evaluated: empty cells, as in the cells' CSV
+                            cols += ["", "", ""]
+                            continue
+                        std = np.std(vals, ddof=1) if vals.size > 1 else np.nan
+                        cols += [f"{vals.mean():.6f}", f"{std:.6f}",
+                                 ";".join(f"{v:.6f}" for v in vals)]  # fmt: skip
+                    w.writerow([b, d, recall.edges[i], recall.edges[i + 1], counts[i], *cols,
+                                device])  # fmt: skip
     traces: dict[str, np.ndarray] = {}
     for c in cells + pause_cells:
         key = f"{c.backbone}/{c.protocol.name}/{c.delta:g}"
@@ -1322,6 +1365,8 @@ def write_outputs(
     for (b, p, d), (sums, counts) in recall.bins.items():
         traces[f"recall/{b}/{p}/{d:g}/sums"] = sums
         traces[f"recall/{b}/{p}/{d:g}/counts"] = counts
+    for (b, p, d), (sums, _) in (recall.zeroed or {}).items():
+        traces[f"recall/{b}/{p}/{d:g}/zeroed_sums"] = sums
     np.savez_compressed(
         paths["traces"],
         **traces,

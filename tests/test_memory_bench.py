@@ -373,6 +373,15 @@ def test_memory_bench_tiny_end_to_end_writes_its_files(tmp_path):
         n = sum(int(traces[f"recall/deltanet/{p}/{d}/counts"].sum()) for p in ("P1", "P2"))
         assert n == sum(int(r["samples"]) for r in recall if r["delta"] == d)
         assert n <= 2 * (50 + 50) * 25  # lanes x backward steps (P1 + P2) x map rows
+    # The memory-zeroed recall curve: the same rows binned (same counts), other errors.
+    for p in ("P1", "P2"):
+        for d in ("0.2", "0.8"):
+            kept, zeroed = (traces[f"recall/deltanet/{p}/{d}/{k}"] for k in ("sums", "zeroed_sums"))
+            assert zeroed.shape == kept.shape and not np.allclose(zeroed, kept)
+    for r in recall:
+        z = [float(v) for v in r["rmse_zeroed_m_seeds"].split(";")]
+        assert len(z) == 2 and all(np.isfinite(z))
+    assert "| deltanet, zeroed |" in md
     # A second run finds the estimators it saved and does not train again.
     logs = []
     mb.run_benchmark(mb.tiny_config(backbones=("deltanet",), protocols=("P1",), deltas=(0.2,),
@@ -584,18 +593,30 @@ def test_recall_curve_of_a_crafted_walk_recovers_the_error_it_was_given():
     dist = np.asarray(mb.recall_distance(jnp.asarray(x), jnp.asarray(offsets), 0.43, 1.87))
     back = dist[:, 52:]
     sq = np.where(np.isfinite(back), (0.1 + 0.2 * np.nan_to_num(back, posinf=0)) ** 2, 1.0)
-    recall = mb.Recall(np.arange(0, 8.01, 0.25), {}, 0.43, 1.87)
-    recall.bins[("a", "P", 0.2)] = mb.recall_bins(back, sq[None], recall.edges)
-    rmse, counts = recall.pooled("a")
+    recall = mb.Recall(np.arange(0, 64.01, 0.25), {}, 0.43, 1.87)  # the table's ranges reach 64 m
+    recall.bins[("deltanet", "P", 0.2)] = mb.recall_bins(back, sq[None], recall.edges)
+    rmse, counts = recall.pooled("deltanet")
     ok = counts > 0
     centres = 0.5 * (recall.edges[:-1] + recall.edges[1:])
     np.testing.assert_allclose(rmse[0, ok], 0.1 + 0.2 * centres[ok], atol=0.2 * 0.125 + 1e-9)
     # Coarser bins are sums of the fine ones.
-    coarse, c_counts = recall.pooled("a", edges=np.array([0.0, 1.0, 4.0, 8.0]))
+    coarse, c_counts = recall.pooled("deltanet", edges=np.array([0.0, 1.0, 4.0, 8.0]))
     for lo, hi, i in ((0, 4, 0), (4, 16, 1), (16, 32, 2)):
         assert c_counts[i] == counts[lo:hi].sum()
     with pytest.raises(ValueError, match="not fine-bin edges"):
-        recall.pooled("a", edges=np.array([0.0, 0.3]))
+        recall.pooled("deltanet", edges=np.array([0.0, 0.3]))
+    # The memory-zeroed curve comes back from its own bins; the table shows both rows.
+    with pytest.raises(ValueError, match="no memory-zeroed curve for 'deltanet'"):
+        recall.pooled("deltanet", zeroed=True)
+    recall = recall._replace(
+        zeroed={("deltanet", "P", 0.2): mb.recall_bins(back, 4 * sq[None], recall.edges)}
+    )
+    z, z_counts = recall.pooled("deltanet", zeroed=True)
+    np.testing.assert_array_equal(z_counts, counts)
+    np.testing.assert_allclose(z[0, ok], 2 * rmse[0, ok], rtol=1e-12)
+    cfg = mb.tiny_config(backbones=("deltanet",), recall_bin_m=0.25)
+    table = mb.recall_table(recall, cfg).splitlines()
+    assert table[2].startswith("| deltanet |") and table[3].startswith("| deltanet, zeroed |")
 
 
 def test_camera_footprint_is_where_the_centre_rays_meet_flat_ground():
