@@ -644,6 +644,10 @@ def train_backbone(
 def training_key(cfg: BenchConfig, kind: str) -> str:
     """What a trained estimator depends on (every setting but the evaluation's), as JSON."""
     fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _EVAL_ONLY_FIELDS}
+    # The scripted walk takes its phases from the protocol (train_schedule below), never from
+    # the command's drawn-phase bounds; left out, estimators saved before they existed still load.
+    for name in ("t_forward_max", "t_backward_max"):
+        fields["walk"]["command"].pop(name)
     # The training walk's resolved durations: P5's backward time is an evaluation field except
     # where P5 is also the training walk.
     fields["train_schedule"] = dataclasses.asdict(cfg.train_protocol())

@@ -88,6 +88,11 @@ class ScriptedConfig:
             )
         if self.speed_wobble >= 1:
             raise ValueError(f"ScriptedConfig.speed_wobble must be < 1, got {self.speed_wobble!r}")
+        if self.command.varied:
+            raise ValueError(
+                "ScriptedConfig.command: t_forward_max / t_backward_max draw the env's phase "
+                "lengths; a scripted walk's phases are its protocol's (leave them None)"
+            )
 
 
 def tiny_config() -> ScriptedConfig:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 
 import jax.numpy as jnp
@@ -179,6 +180,21 @@ def test_scripted_config_is_validated():
         scripted.ScriptedConfig(gait_frequency=0.0)
     with pytest.raises(ValueError, match="speed_wobble"):
         scripted.ScriptedConfig(speed_wobble=-0.1)
+    with pytest.raises(ValueError, match="ScriptedConfig.command: t_forward_max"):
+        scripted.ScriptedConfig(command=scripted.CommandConfig(t_backward_max=30.0))
+
+
+def test_estimators_saved_before_the_drawn_phase_fields_keep_their_key():
+    """The training key leaves out the command's drawn-phase bounds (a scripted walk never reads
+    them), so estimators trained before they existed still load."""
+    from lf2wb_jax import memory_bench as mb
+
+    cfg = mb.tiny_config()
+    key = json.loads(mb.training_key(cfg, "deltanet"))
+    assert set(key["walk"]["command"]) == {
+        "forward_speed", "backward_speed", "t_forward", "t_backward", "heading_gain",
+        "max_yaw_rate", "init_yaw", "backward_within_forward",
+    }  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- the benchmark
