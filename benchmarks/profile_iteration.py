@@ -162,11 +162,14 @@ class Timer:
 
 
 def spread_episodes(env_state: Any, episode_steps: int, key: jax.Array) -> Any:
-    """The batch with its episode step counters spread over [0, episode_steps), as mid-training."""
+    """The batch with its episode step counters spread over [0, each env's episode length), as
+    mid-training (the length: info["schedule"] where the env draws phases, else episode_steps)."""
     info = env_state.info
     if not isinstance(info, dict) or "step" not in info:
         return env_state
-    step = jax.random.randint(key, info["step"].shape, 0, episode_steps, info["step"].dtype)
+    end = info["schedule"][..., 1] if "schedule" in info else episode_steps
+    u = jax.random.uniform(key, info["step"].shape)
+    step = jnp.minimum(jnp.floor(u * end), jnp.asarray(end) - 1).astype(info["step"].dtype)
     return env_state.replace(info=dict(info, step=step))
 
 

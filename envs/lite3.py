@@ -108,6 +108,15 @@ class CommandConfig:
         b = self.t_backward if self.t_backward_max is None else self.t_backward_max
         return f, b
 
+    def describe(self) -> str:
+        """The schedule in words, e.g. '10 s forward → 10 s back' or '10-30 s forward → ...'."""
+
+        def span(low: float, high: float) -> str:
+            return f"{low:g} s" if high == low else f"{low:g}-{high:g} s"
+
+        (f, b), lows = self.longest, (self.t_forward, self.t_backward)
+        return f"{span(lows[0], f)} forward → {span(lows[1], b)} back"
+
     @property
     def varied(self) -> bool:
         """Whether phase lengths are drawn per episode (either `*_max` wider than its base)."""
@@ -263,6 +272,36 @@ def sample_schedule(key: jax.Array, cfg: EnvConfig) -> jax.Array:
         return jnp.array([low[0], low[0] + low[1]], jnp.int32)
     n = jax.random.randint(key, (2,), jnp.array(low), jnp.array(high) + 1, jnp.int32)
     return jnp.stack([n[0], n[0] + n[1]]).astype(jnp.int32)
+
+
+def sample_episode_command(
+    k_forward: jax.Array, k_backward: jax.Array, cfg: EnvConfig
+) -> tuple[jax.Array, jax.Array]:
+    """One episode's (schedule [2] int32 control steps, speeds [2] m/s), as a reset draws them.
+
+    Drawn phase lengths take a key folded from the forward speed's (not a new split), so with
+    fixed phases every draw of a reset is what it was before phases could be drawn; the
+    backward-speed cap then uses this episode's own durations.
+    """
+    schedule = sample_schedule(jax.random.fold_in(k_forward, 1), cfg)
+    durations = None
+    if cfg.command.varied:
+        durations = tuple(episode_durations(schedule, cfg))
+    return schedule, sample_speeds(k_forward, k_backward, cfg.command, durations)
+
+
+def episode_durations(schedule: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """(forward, backward) phase lengths [..., 2] in s from schedules [..., 2] (control steps).
+
+    With fixed phases, the config's seconds exactly (as before phases could be drawn: a
+    t_forward that is not a whole number of steps keeps its value).
+    """
+    schedule = jnp.asarray(schedule)
+    if not cfg.command.varied:
+        c = cfg.command
+        return jnp.broadcast_to(jnp.array([c.t_forward, c.t_backward], jnp.float32), schedule.shape)
+    steps = jnp.stack([schedule[..., 0], schedule[..., 1] - schedule[..., 0]], -1)
+    return steps.astype(jnp.float32) * jnp.float32(cfg.control.dt)
 
 
 def sample_speeds(
@@ -518,13 +557,7 @@ class Lite3Env(Env):
         model = self._model(params)
         data = mjx.make_data(model).replace(qpos=qpos, qvel=jnp.zeros(self.mj_model.nv))
         data = mjx.kinematics(model, data)
-        # Drawn phase lengths take a key folded from the speeds' (not a 7th split), so fixed
-        # phases keep every other draw of a reset as it was.
-        schedule = sample_schedule(jax.random.fold_in(keys[3], 1), cfg)
-        durations = None
-        if cfg.command.varied:
-            durations = (schedule[0] * self.dt, (schedule[1] - schedule[0]) * self.dt)
-        speeds = sample_speeds(keys[3], keys[4], cfg.command, durations)
+        schedule, speeds = sample_episode_command(keys[3], keys[4], cfg)
         zero4 = jnp.zeros(4)
         feet = data.site_xpos[self._foot_sites]
         foot_contact = feet[:, 2] - C.FOOT_RADIUS - height_at(self.terrain, feet[:, :2]) < 0.01

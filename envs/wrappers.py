@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from brax.envs.base import State, Wrapper
 
 from envs.curriculum import CurriculumState, init_curriculum, update_curriculum
-from envs.lite3 import Lite3Env
+from envs.lite3 import Lite3Env, episode_durations
 
 
 def _where(done: jax.Array, new: Any, old: Any) -> Any:
@@ -131,10 +131,8 @@ class AutoResetWrapper(Wrapper):
         done = state.done > 0.5
         keys = jax.vmap(lambda k: jax.random.split(k, 2))(info["rng"])
         k_cur = jax.random.fold_in(keys[0, 1], 1)
-        sched = info["schedule"]  # this episode's phase lengths, in control steps
-        commanded = (
-            info["speeds"] * jnp.stack([sched[:, 0], sched[:, 1] - sched[:, 0]], -1) * env.dt
-        )
+        # Distances commanded in this episode's own phases (m), what the progress is a share of.
+        commanded = info["speeds"] * episode_durations(info["schedule"], env.cfg)
         frac = jnp.stack([info["forward_progress"], info["backward_progress"]], -1) / jnp.maximum(
             commanded, 1e-6
         )

@@ -1237,7 +1237,8 @@ def plot_recall(
 ) -> None:
     """Backward RMSE against metres walked since the terrain was in view: one panel for all
     deltas, one per delta; a curve per backbone (mean over seeds, band: the seeds' std), dashed
-    in the same colour with the state zeroed at the switch where that was evaluated."""
+    in the same colour (mean only, no band) with the state zeroed at the switch where that was
+    evaluated."""
     plt = _plot_setup()
     groups = [("all δ", None)] + [(f"δ={d:g}", [d]) for d in deltas]
     fig, axes = plt.subplots(
@@ -1312,9 +1313,9 @@ def write_outputs(
     zeroed_recall = ""
     if recall.zeroed:
         zeroed_recall = (
-            " The 'zeroed' rows are the same walks with the state zeroed at the switch: the "
-            "estimator knows only what it has seen since, so the gap to the row above is what "
-            "the memory recalls at that distance, apart from how long the backward walk has been."
+            " The 'zeroed' rows are the same walks with the state zeroed at the switch, so it "
+            "holds only what the camera saw since: the gap to the row above is what the memory of "
+            "the forward phase is worth for ground seen that far back."
         )
     md = (
         f"# Terrain-memory benchmark ({size})\n\n"

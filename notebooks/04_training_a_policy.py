@@ -74,10 +74,7 @@ nb.markdown(
         [
             ["backbone", cfg.backbone],
             ["environments × window", f"{cfg.ppo.num_envs} × {cfg.ppo.window_length} steps"],
-            [
-                "episode",
-                f"{cfg.env.command.t_forward:g} s forward → {cfg.env.command.t_backward:g} s back",
-            ],
+            ["episode", cfg.env.command.describe()],
             ["iterations", cfg.run.iterations],
             ["run directory", run_dir],
         ],

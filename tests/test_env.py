@@ -337,7 +337,7 @@ def test_each_episode_switches_and_ends_on_its_own_schedule(tiny_env_batch, fres
     fwd, total = env.cfg.forward_steps, env.cfg.episode_steps
     np.testing.assert_array_equal(np.asarray(fresh.info["schedule"]), [[fwd, total]] * 4)
     # env 0 switches early, env 1 late, env 2 times out early, env 3 keeps the config's schedule.
-    sched = jnp.array([[20, total], [fwd + 10, total], [20, 40], [fwd, total]], jnp.int32)
+    sched = jnp.array([[20, total], [fwd + 10, total - 10], [20, 40], [fwd, total]], jnp.int32)
     step = jnp.array([19, 19, 39, fwd - 1], jnp.int32)
     s = fresh.replace(info=dict(fresh.info, schedule=sched, step=step))
     out = tiny_env_batch.step(s, jnp.zeros((4, 12)))
@@ -352,8 +352,12 @@ def test_each_episode_switches_and_ends_on_its_own_schedule(tiny_env_batch, fres
     np.testing.assert_array_equal(np.asarray(out.info["schedule"][2]), [fwd, total])
     assert int(out.info["step"][2]) == 0
     # Clock: time to this episode's switch and end, over the longest forward phase / episode.
-    n, f = np.array([20, 20, fwd]), np.array([20, fwd + 10, fwd])
-    clock = np.stack([n >= f, np.maximum(f - n, 0) / fwd, np.maximum(total - n, 0) / total], -1)
+    n, f, t = (
+        np.array([20, 20, fwd]),
+        np.array([20, fwd + 10, fwd]),
+        np.array([total, total - 10, total]),
+    )
+    clock = np.stack([n >= f, np.maximum(f - n, 0) / fwd, np.maximum(t - n, 0) / total], -1)
     np.testing.assert_allclose(
         np.asarray(out.obs["privileged"]["episode_clock"])[[0, 1, 3]], clock, atol=1e-6
     )

@@ -127,6 +127,8 @@ def test_drawn_phases_span_their_ranges_in_whole_control_steps():
     )
     cfg = dataclasses.replace(lite3.EnvConfig(), command=cmd)
     assert cmd.varied and cmd.longest == (30.0, 30.0)
+    assert cmd.describe() == "10-30 s forward → 5-30 s back"
+    assert lite3.CommandConfig().describe() == "10 s forward → 10 s back"
     assert (cfg.forward_steps, cfg.episode_steps) == (1500, 3000)  # the longest episode
     sched = _schedules(cfg)
     fwd, bwd = sched[:, 0], sched[:, 1] - sched[:, 0]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from envs import constants as C
-from envs import rewards
+from envs import lite3, rewards
 from envs.lite3 import CommandConfig, sample_speeds
 
 DT = 0.02
@@ -143,6 +143,43 @@ def test_drawn_phases_cap_the_backward_speed_by_each_episodes_own_durations():
     # further back than they came.
     nominal = np.asarray(jax.vmap(lambda k: sample_speeds(k[0], k[1], cmd))(keys))
     assert np.mean(nominal[:, 1] * t[:, 1] > nominal[:, 0] * t[:, 0] * (1 + 1e-5)) > 0.2
+
+
+@pytest.mark.parametrize("t_forward", [10.0, 1.5, 1.01])
+def test_fixed_phase_resets_draw_what_they_drew_before_phases_could_be_drawn(t_forward):
+    """The reset's command with fixed phases: the speeds of `sample_speeds` from the same keys,
+    bit for bit, the configured schedule, and the commanded distances v * t of the config's
+    seconds (1.01 s is not a whole number of 20 ms steps: it keeps its value)."""
+    cmd = CommandConfig(t_forward=t_forward, t_backward=1.5)
+    cfg = dataclasses.replace(lite3.EnvConfig(), command=cmd)
+    keys = jax.random.split(jax.random.PRNGKey(5), 2 * 2000).reshape(2000, 2, 2)
+    sched, speeds = jax.vmap(lambda k: lite3.sample_episode_command(k[0], k[1], cfg))(keys)
+    old = jax.vmap(lambda k: sample_speeds(k[0], k[1], cmd))(keys)
+    np.testing.assert_array_equal(np.asarray(speeds), np.asarray(old))
+    np.testing.assert_array_equal(
+        np.asarray(sched), [[cfg.forward_steps, cfg.episode_steps]] * 2000
+    )
+    commanded = speeds * lite3.episode_durations(sched, cfg)
+    np.testing.assert_array_equal(
+        np.asarray(commanded), np.asarray(old * jnp.array([t_forward, 1.5]))
+    )
+
+
+def test_drawn_phase_resets_walk_back_only_over_what_they_walked_forward():
+    cmd = CommandConfig(t_forward=10.0, t_forward_max=30.0, t_backward=10.0, t_backward_max=30.0)
+    cfg = dataclasses.replace(lite3.EnvConfig(), command=cmd)
+    keys = jax.random.split(jax.random.PRNGKey(6), 2 * 5000).reshape(5000, 2, 2)
+    sched, speeds = jax.vmap(lambda k: lite3.sample_episode_command(k[0], k[1], cfg))(keys)
+    t = np.asarray(lite3.episode_durations(sched, cfg))
+    sched, v = np.asarray(sched), np.asarray(speeds)
+    np.testing.assert_allclose(t, np.stack([sched[:, 0], sched[:, 1] - sched[:, 0]], -1) * 0.02)
+    assert np.ptp(t[:, 0]) > 19.0 and np.ptp(t[:, 1]) > 19.0  # the phases are drawn
+    assert np.all(v[:, 1] * t[:, 1] <= v[:, 0] * t[:, 0] * (1 + 1e-5))
+    # A short forward walk before a long backward phase is walked back slower than the range's
+    # low end: that is the cap keeping the robot on ground it saw (docs/env.md).
+    slow = v[:, 1] < cmd.backward_speed[0] - 1e-6
+    assert 0.02 < slow.mean() < 0.3
+    np.testing.assert_allclose(v[slow, 1] * t[slow, 1], v[slow, 0] * t[slow, 0], rtol=1e-5)
 
 
 def test_env_resets_draw_capped_backward_commands(tiny_env_batch):
