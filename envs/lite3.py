@@ -284,10 +284,8 @@ def sample_episode_command(
     backward-speed cap then uses this episode's own durations.
     """
     schedule = sample_schedule(jax.random.fold_in(k_forward, 1), cfg)
-    durations = None
-    if cfg.command.varied:
-        durations = tuple(episode_durations(schedule, cfg))
-    return schedule, sample_speeds(k_forward, k_backward, cfg.command, durations)
+    durations = episode_durations(schedule, cfg)
+    return schedule, sample_speeds(k_forward, k_backward, cfg.command, tuple(durations))
 
 
 def episode_durations(schedule: jax.Array, cfg: EnvConfig) -> jax.Array:
@@ -318,11 +316,11 @@ def sample_speeds(
     """
     v_f = jax.random.uniform(k_forward, (), minval=c.forward_speed[0], maxval=c.forward_speed[1])
     lo, hi = jnp.float32(c.backward_speed[0]), jnp.float32(c.backward_speed[1])
-    if durations is None and c.backward_within_forward and c.t_backward > 0.0:
-        hi = jnp.minimum(hi, v_f * c.t_forward / c.t_backward)
-        lo = jnp.minimum(lo, hi)
-    elif durations is not None and c.backward_within_forward:
+    if c.backward_within_forward:
+        if durations is None:
+            durations = (c.t_forward, c.t_backward)
         t_f, t_b = (jnp.asarray(t, jnp.float32) for t in durations)
+        # No backward phase, no cap (and no division by zero).
         hi = jnp.where(t_b > 0.0, jnp.minimum(hi, v_f * t_f / jnp.maximum(t_b, 1e-9)), hi)
         lo = jnp.minimum(lo, hi)
     v_b = jax.random.uniform(k_backward, (), minval=lo, maxval=hi)

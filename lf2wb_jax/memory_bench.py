@@ -1352,14 +1352,7 @@ def write_outputs(
                 rmse, counts = recall.pooled(b, [d])
                 z = recall.pooled(b, [d], zeroed=True)[0] if recall.has_zeroed(b) else None
                 for i in np.flatnonzero(counts):
-                    cols = []
-                    for vals in (rmse[:, i], None if z is None else z[:, i]):
-                        if vals is None:  # not evaluated: empty cells, as in the cells' CSV
-                            cols += ["", "", ""]
-                            continue
-                        std = np.std(vals, ddof=1) if vals.size > 1 else np.nan
-                        cols += [f"{vals.mean():.6f}", f"{std:.6f}",
-                                 ";".join(f"{v:.6f}" for v in vals)]  # fmt: skip
+                    cols = _seed_columns(rmse[:, i]) + _seed_columns(None if z is None else z[:, i])
                     w.writerow([b, d, recall.edges[i], recall.edges[i + 1], counts[i], *cols,
                                 device])  # fmt: skip
     traces: dict[str, np.ndarray] = {}
@@ -1418,6 +1411,15 @@ def write_outputs(
     )
     paths["config"].write_text(json.dumps(dataclasses.asdict(cfg), indent=1, default=str))
     return paths
+
+
+def _seed_columns(vals: np.ndarray | None) -> list[str]:
+    """CSV cells mean, sample std and ';'-joined values of per-seed RMSEs [S] (m); three empty
+    cells where not evaluated (None), as in the cells' CSV."""
+    if vals is None:
+        return ["", "", ""]
+    std = np.std(vals, ddof=1) if vals.size > 1 else np.nan
+    return [f"{vals.mean():.6f}", f"{std:.6f}", ";".join(f"{v:.6f}" for v in vals)]
 
 
 def _write_cells_csv(path: Path, cells: Sequence[CellResult], device: str) -> None:
