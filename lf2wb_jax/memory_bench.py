@@ -13,7 +13,9 @@ parameter counts matched by `networks.backbones`) is trained as the trainer trai
   target clipped to +-map_target_clip m as `ppo.PPOConfig` does), proprio normalised by fixed
   dataset statistics;
 - `seeds` training seeds per backbone, trained together (vmapped): each seed has its own
-  initialisation and its own stream order over the same rendered training episodes;
+  initialisation and its own stream order over the same rendered training episodes
+  (`--train-seed` splits them over runs: `--train-seed 1 --seeds 2` adds seeds 1-2 to a
+  `--seeds 1` run, while `--seed` also moves the episodes and the evaluation walks);
 then evaluated, with windows of K and carried state (which equals step-by-step inference), on
 fresh lanes generated at exactly each delta for every protocol P1-P5, and on P1 with the robot
 standing still for each of `pauses` seconds between the forward and the backward phase.
@@ -105,7 +107,12 @@ class BenchConfig:
     # backward: the same walk with no memory of the forward phase, the reference that says how
     # much of each backbone's backward accuracy its memory gives.
     zeroed_reference: bool = True
+    # The data seed: training lanes, their rendered walks and the evaluation walks. It is also the
+    # first training seed (initialisation and stream order) unless `train_seed` is set, so that
+    # seeds split over several runs (`seed=0, train_seed=1, seeds=2` beside `seed=0, seeds=1`)
+    # are the same estimators, on the same data and walks, as one `seeds=3` run.
     seed: int = 0
+    train_seed: int | None = None
     terrain: terrain_lib.TerrainConfig = dataclasses.field(
         default_factory=terrain_lib.TerrainConfig
     )
@@ -119,6 +126,12 @@ class BenchConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"BenchConfig.{name} must be a positive int, got {value!r}")
+        if self.train_seed is not None and (
+            not isinstance(self.train_seed, int) or self.train_seed < 0
+        ):
+            raise ValueError(
+                f"BenchConfig.train_seed must be None or an int >= 0, got {self.train_seed!r}"
+            )
         for name in self.backbones:
             if name not in bb.BACKBONES:
                 raise ValueError(
@@ -190,8 +203,9 @@ class BenchConfig:
             terrain_lib.check_lane_fits(self.terrain, p.forward_s, speed)
 
     def training_seeds(self) -> tuple[int, ...]:
-        """The training seeds of every backbone."""
-        return tuple(self.seed + i for i in range(self.seeds))
+        """The training seeds of every backbone: `train_seed` (default `seed`) and the next ones."""
+        first = self.seed if self.train_seed is None else self.train_seed
+        return tuple(first + i for i in range(self.seeds))
 
 
 def scale_protocol(p: P.Protocol, scale: float) -> P.Protocol:
@@ -648,6 +662,10 @@ def training_key(cfg: BenchConfig, kind: str) -> str:
     # the command's drawn-phase bounds; left out, estimators saved before they existed still load.
     for name in ("t_forward_max", "t_backward_max"):
         fields["walk"]["command"].pop(name)
+    # `train_seed=None` and `train_seed=seed` are one setting, kept out of the key so estimators
+    # saved before the field existed still load; any other first training seed is in it.
+    if cfg.train_seed in (None, cfg.seed):
+        fields.pop("train_seed")
     # The training walk's resolved durations: P5's backward time is an evaluation field except
     # where P5 is also the training walk.
     fields["train_schedule"] = dataclasses.asdict(cfg.train_protocol())
@@ -1464,7 +1482,7 @@ def _config_from_args(args: argparse.Namespace, size: str) -> BenchConfig:
     if args.pauses is not None:
         overrides["pauses"] = _floats(args.pauses, "--pauses")
     for name in ("p5_backward_s", "updates", "seeds", "eval_lanes", "train_lanes", "rows", "seed",
-                 "pause_protocol"):  # fmt: skip
+                 "train_seed", "pause_protocol"):  # fmt: skip
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     if args.train_protocol is not None:
@@ -1519,7 +1537,20 @@ def make_parser() -> argparse.ArgumentParser:
         default=None,
         help="protocol whose schedule the training walks follow (default P1, the env's episode)",
     )
-    ap.add_argument("--seed", type=int, default=None, help="first training seed (default 0)")
+    ap.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of the training lanes, their walks and the evaluation walks; also the first "
+        "training seed unless --train-seed (default 0)",
+    )
+    ap.add_argument(
+        "--train-seed",
+        type=int,
+        default=None,
+        help="first training seed (initialisation, stream order; default --seed): "
+        "--train-seed 1 --seeds 2 trains seeds 1-2 of a --seeds 3 run, on the same data",
+    )
     ap.add_argument(
         "--retrain",
         action="store_true",

@@ -672,8 +672,9 @@ def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path):
         "deltanet", dataclasses.replace(cfg, seeds=2), data, log=lambda s: None
     )
     for i, seed in enumerate((0, 1)):
+        # train_seed moves the training seed alone: the data and walks stay the run's (seed=0).
         alone = mb.train_backbone(
-            "deltanet", dataclasses.replace(cfg, seeds=1, seed=seed), data, log=lambda s: None
+            "deltanet", dataclasses.replace(cfg, seeds=1, train_seed=seed), data, log=lambda s: None
         )
         for a, b in zip(jax.tree.leaves(both.params), jax.tree.leaves(alone.params), strict=True):
             np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b)[0], rtol=2e-4, atol=2e-6)
@@ -687,6 +688,19 @@ def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path):
     np.testing.assert_array_equal(back.normaliser.mean["proprio"], both.normaliser.mean["proprio"])
     assert mb.load_trained(path, dataclasses.replace(cfg, seeds=2, updates=3), "deltanet") is None
     assert mb.load_trained(path, dataclasses.replace(cfg, seeds=2), "lstm") is None
+    # Split seeds are other estimators than the run's, and seed=1 (other data) is not train_seed=1.
+    assert (
+        mb.load_trained(path, dataclasses.replace(cfg, seeds=2, train_seed=1), "deltanet") is None
+    )
+    assert mb.load_trained(path, dataclasses.replace(cfg, seeds=2, train_seed=0), "deltanet")
+    keys = {mb.training_key(dataclasses.replace(cfg, **kw), "deltanet")
+            for kw in ({"seed": 1}, {"train_seed": 1}, {"seed": 1, "train_seed": 1})}  # fmt: skip
+    assert len(keys) == 2
+    args = mb.make_parser().parse_args(["--train-seed", "1", "--seeds", "2"])
+    split = mb._config_from_args(args, "tiny")
+    assert (split.seed, split.training_seeds()) == (0, (1, 2))
+    with pytest.raises(ValueError, match="train_seed"):
+        dataclasses.replace(cfg, train_seed=-1)
 
 
 def test_training_walks_follow_the_chosen_protocol():
