@@ -693,9 +693,10 @@ def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path):
         mb.load_trained(path, dataclasses.replace(cfg, seeds=2, train_seed=1), "deltanet") is None
     )
     assert mb.load_trained(path, dataclasses.replace(cfg, seeds=2, train_seed=0), "deltanet")
-    keys = {mb.training_key(dataclasses.replace(cfg, **kw), "deltanet")
-            for kw in ({"seed": 1}, {"train_seed": 1}, {"seed": 1, "train_seed": 1})}  # fmt: skip
-    assert len(keys) == 2
+    def key_of(**kw):
+        return mb.training_key(dataclasses.replace(cfg, **kw), "deltanet")
+
+    assert key_of(seed=1) == key_of(seed=1, train_seed=1) != key_of(train_seed=1)
     args = mb.make_parser().parse_args(["--train-seed", "1", "--seeds", "2"])
     split = mb._config_from_args(args, "tiny")
     assert (split.seed, split.training_seeds()) == (0, (1, 2))
