@@ -693,6 +693,7 @@ def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path):
         mb.load_trained(path, dataclasses.replace(cfg, seeds=2, train_seed=1), "deltanet") is None
     )
     assert mb.load_trained(path, dataclasses.replace(cfg, seeds=2, train_seed=0), "deltanet")
+
     def key_of(**kw):
         return mb.training_key(dataclasses.replace(cfg, **kw), "deltanet")
 
