@@ -714,6 +714,109 @@ def load_trained(path: Path, cfg: BenchConfig, kind: str) -> Trained | None:
     )
 
 
+def _seedless(key: str) -> dict:
+    """A training key's fields (JSON) without its training seeds: what runs that split one
+    run's seeds (`train_seed`, `seeds`) share."""
+    fields = json.loads(key)
+    for name in ("seeds", "train_seed"):
+        fields.pop(name, None)
+    return fields
+
+
+def _differences(here: Any, there: Any, prefix: str = "") -> list[str]:
+    """'field: X here, Y there' for each (dotted) field where two key dicts differ."""
+    if isinstance(here, dict) and isinstance(there, dict):
+        return [
+            line
+            for k in sorted(here.keys() | there.keys())
+            for line in _differences(here.get(k), there.get(k), f"{prefix}{k}.")
+        ]
+    return [] if here == there else [f"{prefix[:-1]}: {here!r} here, {there!r} there"]
+
+
+def trained_path(source: Path, kind: str) -> Path:
+    """Where a run saved `kind`'s estimators: SOURCE/trained/<kind>.msgpack, or
+    SOURCE/<kind>.msgpack where SOURCE is the trained/ folder itself."""
+    nested = Path(source) / "trained" / f"{kind}.msgpack"
+    return nested if nested.is_file() else Path(source) / f"{kind}.msgpack"
+
+
+def _read_sources(
+    cfg: BenchConfig, kind: str, sources: Sequence[Path]
+) -> dict[int, tuple[Path, int, dict]]:
+    """{training seed: (file, index in it, its blob)} of `kind`'s estimators saved by the runs
+    `sources`, for every training seed of `cfg`; ValueError naming the source, the setting or
+    the seed where they cannot be those of `cfg` (other settings, a seed twice, one missing)."""
+    from flax import serialization
+
+    want = _seedless(training_key(cfg, kind))
+    found: dict[int, tuple[Path, int, dict]] = {}
+    for source in sources:
+        path = trained_path(source, kind)
+        if not path.is_file():
+            raise ValueError(f"--trained-from: {source} holds no saved {kind} estimators ({path})")
+        blob = serialization.msgpack_restore(path.read_bytes())
+        diff = _differences(want, _seedless(blob.get("key", "{}")))
+        if diff:
+            raise ValueError(
+                f"--trained-from: {path} was trained with other settings than this run's: "
+                + "; ".join(diff[:4])
+                + ("; ..." if len(diff) > 4 else "")
+            )
+        for i, seed in enumerate(int(s) for s in blob["seeds"]):
+            if seed in found:
+                raise ValueError(
+                    f"--trained-from: training seed {seed} of {kind} is in both {found[seed][0]} "
+                    f"and {path}"
+                )
+            found[seed] = (path, i, blob)
+    missing = [s for s in cfg.training_seeds() if s not in found]
+    if missing:
+        raise ValueError(
+            f"--trained-from: no saved {kind} estimator of training seed(s) "
+            f"{', '.join(map(str, missing))} (the sources hold {sorted(found) or 'none'}; "
+            f"this run's --seeds/--train-seed ask for {list(cfg.training_seeds())})"
+        )
+    first = found[cfg.training_seeds()[0]][2]["normaliser"]
+    for seed in cfg.training_seeds():
+        path, _, blob = found[seed]
+        same = jax.tree.map(
+            lambda a, b: np.allclose(a, b, rtol=1e-5, atol=1e-7), first, blob["normaliser"]
+        )
+        if not all(jax.tree.leaves(same)):
+            raise ValueError(
+                f"--trained-from: {path} normalised its inputs otherwise (other training data?)"
+            )
+    return {s: found[s] for s in cfg.training_seeds()}
+
+
+def gather_trained(cfg: BenchConfig, kind: str, sources: Sequence[Path]) -> Trained:
+    """`kind`'s estimators for every training seed of `cfg`, gathered from runs that trained
+    them split over `--train-seed` (params stacked [S, ...] in seed order; `seconds` the
+    sources' training seconds summed), as one run of `cfg.seeds` seeds would hold them."""
+    by_seed = _read_sources(cfg, kind, sources)
+    params = _stack(
+        [
+            jax.tree.map(lambda x, i=i: jnp.asarray(x[i]), b["params"])
+            for _, i, b in by_seed.values()
+        ]
+    )
+    blob = next(iter(by_seed.values()))[2]
+    one = jax.tree.map(lambda x: x[0], params)
+    seconds_per_file = {path: float(b["seconds"]) for path, _, b in by_seed.values()}
+    return Trained(
+        kind,
+        est_lib.Estimator(estimator_config(cfg.estimator, kind)),
+        params,
+        nz.NormaliserState(**jax.tree.map(jnp.asarray, blob["normaliser"])),
+        param_count(one),
+        backbone_param_count(one),
+        tuple(float(b["final_loss"][i]) for _, i, b in by_seed.values()),
+        sum(seconds_per_file.values()),
+        cfg.training_seeds(),
+    )
+
+
 def make_eval_window(est: Any) -> Callable:
     """The jitted evaluation of one window for every seed: (params [S], normaliser, state [S],
     obs [N, K, ...], resets [N, K], target map [N, K, H_m, W_m]) -> (state [S], per-row map MSE
@@ -970,10 +1073,12 @@ def get_trained(
     log: Callable[[str], None] = print,
     timings: dict[str, float] | None = None,
     reuse: bool = True,
+    sources: Sequence[Path] = (),
 ) -> list[Trained]:
     """Every backbone of `kinds` trained with `cfg`: loaded from `trained_dir/<kind>.msgpack`
-    where one was saved with the same training settings (and `reuse`), else trained and saved
-    there."""
+    where one was saved with the same training settings (and `reuse`), else gathered from the
+    runs `sources` where given (`gather_trained`; nothing is trained then), else trained; saved
+    in `trained_dir` either way."""
     timings = {} if timings is None else timings
     out: dict[str, Trained] = {}
     for kind in kinds:
@@ -982,6 +1087,12 @@ def get_trained(
         if found is not None:
             log(f"loaded {kind} ({len(found.seeds)} seeds) from {trained_dir}")
             out[kind] = found
+        elif sources:
+            out[kind] = gather_trained(cfg, kind, sources)
+            log(f"gathered {kind} training seeds {list(out[kind].seeds)} from "
+                f"{', '.join(str(s) for s in sources)}")  # fmt: skip
+            if trained_dir is not None:
+                save_trained(trained_dir / f"{kind}.msgpack", cfg, out[kind])
     missing = [k for k in kinds if k not in out]
     if missing:
         t0 = time.perf_counter()
@@ -1021,14 +1132,15 @@ def run_benchmark(
     log: Callable[[str], None] = print,
     trained_dir: Path | None = None,
     reuse: bool = True,
+    sources: Sequence[Path] = (),
 ) -> BenchResult:
-    """Train every backbone (or load it from `trained_dir`, see `get_trained`), evaluate every
-    P1-P5 cell, every pause and the recall curve."""
+    """Train every backbone (or load it from `trained_dir` or gather it from the runs `sources`,
+    see `get_trained`), evaluate every P1-P5 cell, every pause and the recall curve."""
     timings: dict[str, float] = {}
     dt = cfg.walk.dt
     protocols, pauses = cfg.protocol_list(), cfg.pause_list()
     cfg.check_lanes()  # before any compile or render
-    trained = get_trained(cfg, cfg.backbones, trained_dir, log, timings, reuse)
+    trained = get_trained(cfg, cfg.backbones, trained_dir, log, timings, reuse, sources)
 
     every = cfg.walk.camera.update_every
     evaluators = [make_evaluator(tr, cfg.window, every, cfg.map_target_clip) for tr in trained]
@@ -1552,6 +1664,16 @@ def make_parser() -> argparse.ArgumentParser:
         "--train-seed 1 --seeds 2 trains seeds 1-2 of a --seeds 3 run, on the same data",
     )
     ap.add_argument(
+        "--trained-from",
+        type=Path,
+        nargs="+",
+        default=(),
+        metavar="RUN_DIR",
+        help="evaluate, as one run of --seeds N, the training seeds that these runs (their "
+        "--out-dir or its trained/) trained split with --train-seed on the same settings; "
+        "nothing is trained, and a missing or repeated seed or another setting is an error",
+    )
+    ap.add_argument(
         "--retrain",
         action="store_true",
         help="train even where OUT_DIR/trained/ holds estimators trained with the same settings",
@@ -1565,6 +1687,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
     size = args.size or default_size()
     try:  # a bad option is one line and exit code 2, before anything is compiled
         cfg = _config_from_args(args, size)
+        own = (args.out_dir / "trained").resolve()
+        for source in args.trained_from:
+            if trained_path(source, cfg.backbones[0]).parent.resolve() == own:
+                raise ValueError(
+                    f"--trained-from: {source} is this run's own --out-dir; write the gathered "
+                    "run to another one"
+                )
+        for kind in cfg.backbones if args.trained_from else ():
+            _read_sources(cfg, kind, args.trained_from)  # every seed there, before any compile
     except ValueError as err:
         cli.fail("memory_bench", str(err))
     from lf2wb_jax.jax_setup import enable_compilation_cache, set_matmul_precision
@@ -1574,7 +1705,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
     log = lambda s: print(s, flush=True)
     log(f"memory_bench size={size} device={jax.devices()[0].device_kind}")
     t0 = time.perf_counter()
-    result = run_benchmark(cfg, log, args.out_dir / "trained", reuse=not args.retrain)
+    result = run_benchmark(
+        cfg, log, args.out_dir / "trained", reuse=not args.retrain, sources=args.trained_from
+    )
     result.timings["total"] = time.perf_counter() - t0
     paths = write_outputs(args.out_dir, cfg, result, size)
     print(paths["markdown"].read_text())

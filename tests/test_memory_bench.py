@@ -7,6 +7,7 @@ import csv
 import dataclasses
 import json
 import math
+import re
 
 import jax.numpy as jnp
 import numpy as np
@@ -660,10 +661,10 @@ def test_camera_footprint_is_where_the_centre_rays_meet_flat_ground():
 # ----------------------------------------------------------------------------- seeds, saving
 
 
-def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path):
-    """The vmapped seeds are the same estimators that separate single-seed runs train."""
-    import jax
-
+@pytest.fixture(scope="module")
+def split_seeds():
+    """A tiny config, deltanet trained with seeds 0-1 together, and seeds 0 and 1 trained alone
+    (train_seed moves the training seed alone: the data and walks stay the run's, seed=0)."""
     from lf2wb_jax import memory_bench as mb
 
     cfg = mb.tiny_config(train_lanes=3, updates=2, rows=2, window=10)
@@ -671,11 +672,23 @@ def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path):
     both = mb.train_backbone(
         "deltanet", dataclasses.replace(cfg, seeds=2), data, log=lambda s: None
     )
-    for i, seed in enumerate((0, 1)):
-        # train_seed moves the training seed alone: the data and walks stay the run's (seed=0).
-        alone = mb.train_backbone(
+    alone = [
+        mb.train_backbone(
             "deltanet", dataclasses.replace(cfg, seeds=1, train_seed=seed), data, log=lambda s: None
         )
+        for seed in (0, 1)
+    ]
+    return cfg, both, alone
+
+
+def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path, split_seeds):
+    """The vmapped seeds are the same estimators that separate single-seed runs train."""
+    import jax
+
+    from lf2wb_jax import memory_bench as mb
+
+    cfg, both, alones = split_seeds
+    for i, alone in enumerate(alones):
         for a, b in zip(jax.tree.leaves(both.params), jax.tree.leaves(alone.params), strict=True):
             np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b)[0], rtol=2e-4, atol=2e-6)
         assert both.final_loss[i] == pytest.approx(alone.final_loss[0], rel=1e-4)
@@ -703,6 +716,56 @@ def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path):
     assert (split.seed, split.training_seeds()) == (0, (1, 2))
     with pytest.raises(ValueError, match="train_seed"):
         dataclasses.replace(cfg, train_seed=-1)
+
+
+def test_split_runs_gather_into_one_run(tmp_path, split_seeds, capsys):
+    """--trained-from stacks the seeds that split runs saved, as one run of all of them would
+    hold them, and refuses sources that cannot be that run's (a seed missing or twice, other
+    settings, no file, the run's own folder)."""
+    import jax
+
+    from lf2wb_jax import memory_bench as mb
+
+    cfg, both, alones = split_seeds
+    two = dataclasses.replace(cfg, seeds=2)
+    runs = [tmp_path / "seed0", tmp_path / "seed1"]
+    for run, seed, alone in zip(runs, (0, 1), alones, strict=True):
+        mb.save_trained(run / "trained" / "deltanet.msgpack",
+                        dataclasses.replace(cfg, seeds=1, train_seed=seed), alone)  # fmt: skip
+    for order in (runs, runs[::-1]):  # seeds take their place by number, not by source order
+        got = mb.gather_trained(two, "deltanet", order)
+        assert got.seeds == (0, 1) and got.final_loss == (alones[0].final_loss[0],
+                                                           alones[1].final_loss[0])  # fmt: skip
+        assert got.seconds == pytest.approx(alones[0].seconds + alones[1].seconds)
+        for g, a0, a1 in zip(*(jax.tree.leaves(t.params) for t in (got, *alones)), strict=True):
+            np.testing.assert_array_equal(np.asarray(g), np.concatenate([a0, a1]))
+        for g, w in zip(*(jax.tree.leaves(t.params) for t in (got, both)), strict=True):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=2e-4, atol=2e-6)
+    # get_trained gathers instead of training and saves the run under its own key.
+    logs: list[str] = []
+    out = mb.get_trained(two, ["deltanet"], tmp_path / "merged", logs.append, sources=runs)
+    assert logs == [f"gathered deltanet training seeds [0, 1] from {runs[0]}, {runs[1]}"]
+    back = mb.load_trained(tmp_path / "merged" / "deltanet.msgpack", two, "deltanet")
+    assert back is not None and back.seeds == (0, 1) and back.final_loss == out[0].final_loss
+    # A source that cannot hold this run's seeds: each is named.
+    for sources, want, message in (
+        (runs[:1], two, "training seed(s) 1"),
+        ([runs[0], runs[0]], two, "training seed 0 of deltanet is in both"),
+        (runs, dataclasses.replace(two, updates=3), "updates: 3 here, 2 there"),
+        (runs, dataclasses.replace(two, seed=1), "seed: 1 here, 0 there"),
+        ([tmp_path / "nowhere"], two, "holds no saved deltanet estimators"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            mb.gather_trained(want, "deltanet", sources)
+    # On the command line: one line and exit code 2, before anything is rendered or compiled.
+    for args, message in (
+        (["--trained-from", str(runs[0])], "other settings than this run's"),
+        (["--out-dir", str(runs[0]), "--trained-from", str(runs[0])], "own --out-dir"),
+    ):
+        with pytest.raises(SystemExit) as exit_:
+            mb.main(["--size", "tiny", "--backbones", "deltanet", *args])
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and message in err and err.count("\n") == 1
 
 
 def test_training_walks_follow_the_chosen_protocol():
