@@ -15,7 +15,8 @@ parameter counts matched by `networks.backbones`) is trained as the trainer trai
 - `seeds` training seeds per backbone, trained together (vmapped): each seed has its own
   initialisation and its own stream order over the same rendered training episodes
   (`--train-seed` splits them over runs: `--train-seed 1 --seeds 2` adds seeds 1-2 to a
-  `--seeds 1` run, while `--seed` also moves the episodes and the evaluation walks);
+  `--seeds 1` run, while `--seed` also moves the episodes and the evaluation walks, and
+  `--trained-from RUN_A RUN_B` evaluates the split runs' seeds together as one run);
 then evaluated, with windows of K and carried state (which equals step-by-step inference), on
 fresh lanes generated at exactly each delta for every protocol P1-P5, and on P1 with the robot
 standing still for each of `pauses` seconds between the forward and the backward phase.
@@ -741,20 +742,38 @@ def trained_path(source: Path, kind: str) -> Path:
     return nested if nested.is_file() else Path(source) / f"{kind}.msgpack"
 
 
+def _same_normaliser(a: dict, b: dict) -> bool:
+    """Whether two saved normalisers (nested dicts of arrays) hold the same statistics."""
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return jax.tree.structure(a) == jax.tree.structure(b) and all(
+        np.shape(x) == np.shape(y) and np.allclose(x, y, rtol=1e-5, atol=1e-7)
+        for x, y in zip(la, lb, strict=True)
+    )
+
+
 def _read_sources(
     cfg: BenchConfig, kind: str, sources: Sequence[Path]
 ) -> dict[int, tuple[Path, int, dict]]:
     """{training seed: (file, index in it, its blob)} of `kind`'s estimators saved by the runs
-    `sources`, for every training seed of `cfg`; ValueError naming the source, the setting or
-    the seed where they cannot be those of `cfg` (other settings, a seed twice, one missing)."""
+    `sources`, exactly the training seeds of `cfg`; ValueError naming the source, the setting or
+    the seed where they cannot be those of `cfg` (no file, other settings or training data, a
+    seed twice, one missing, one not asked for)."""
     from flax import serialization
 
     want = _seedless(training_key(cfg, kind))
+    asked = cfg.training_seeds()
     found: dict[int, tuple[Path, int, dict]] = {}
+    files: dict[Path, Path] = {}
     for source in sources:
         path = trained_path(source, kind)
         if not path.is_file():
-            raise ValueError(f"--trained-from: {source} holds no saved {kind} estimators ({path})")
+            raise ValueError(
+                f"--trained-from: {source} holds no saved {kind} estimators (neither "
+                f"{Path(source) / 'trained' / path.name} nor {path})"
+            )
+        if path.resolve() in files:
+            raise ValueError(f"--trained-from: {source} and {files[path.resolve()]} are one run")
+        files[path.resolve()] = Path(source)
         blob = serialization.msgpack_restore(path.read_bytes())
         diff = _differences(want, _seedless(blob.get("key", "{}")))
         if diff:
@@ -763,31 +782,35 @@ def _read_sources(
                 + "; ".join(diff[:4])
                 + ("; ..." if len(diff) > 4 else "")
             )
-        for i, seed in enumerate(int(s) for s in blob["seeds"]):
+        seeds = [int(v) for v in blob["seeds"]]
+        extra = [v for v in seeds if v not in asked]
+        if extra:
+            raise ValueError(
+                f"--trained-from: {path} holds training seed(s) {', '.join(map(str, extra))}, "
+                f"which this run's --seeds/--train-seed do not ask for ({list(asked)})"
+            )
+        if found:  # the same data give the same statistics; other data, other inputs
+            first_path, _, first = next(iter(found.values()))
+            if not _same_normaliser(first["normaliser"], blob["normaliser"]):
+                raise ValueError(
+                    f"--trained-from: {path} normalised its inputs otherwise than {first_path} "
+                    "(other training data?)"
+                )
+        for i, seed in enumerate(seeds):
             if seed in found:
                 raise ValueError(
                     f"--trained-from: training seed {seed} of {kind} is in both {found[seed][0]} "
                     f"and {path}"
                 )
             found[seed] = (path, i, blob)
-    missing = [s for s in cfg.training_seeds() if s not in found]
+    missing = [v for v in asked if v not in found]
     if missing:
         raise ValueError(
             f"--trained-from: no saved {kind} estimator of training seed(s) "
             f"{', '.join(map(str, missing))} (the sources hold {sorted(found) or 'none'}; "
-            f"this run's --seeds/--train-seed ask for {list(cfg.training_seeds())})"
+            f"this run's --seeds/--train-seed ask for {list(asked)})"
         )
-    first = found[cfg.training_seeds()[0]][2]["normaliser"]
-    for seed in cfg.training_seeds():
-        path, _, blob = found[seed]
-        same = jax.tree.map(
-            lambda a, b: np.allclose(a, b, rtol=1e-5, atol=1e-7), first, blob["normaliser"]
-        )
-        if not all(jax.tree.leaves(same)):
-            raise ValueError(
-                f"--trained-from: {path} normalised its inputs otherwise (other training data?)"
-            )
-    return {s: found[s] for s in cfg.training_seeds()}
+    return {v: found[v] for v in asked}
 
 
 def gather_trained(cfg: BenchConfig, kind: str, sources: Sequence[Path]) -> Trained:
@@ -1076,14 +1099,17 @@ def get_trained(
     sources: Sequence[Path] = (),
 ) -> list[Trained]:
     """Every backbone of `kinds` trained with `cfg`: loaded from `trained_dir/<kind>.msgpack`
-    where one was saved with the same training settings (and `reuse`), else gathered from the
-    runs `sources` where given (`gather_trained`; nothing is trained then), else trained; saved
-    in `trained_dir` either way."""
+    where one was saved with the same training settings (and `reuse`), else trained; gathered
+    from the runs `sources` instead where given (`gather_trained`; nothing is loaded from
+    `trained_dir` or trained then); saved in `trained_dir` either way."""
     timings = {} if timings is None else timings
     out: dict[str, Trained] = {}
     for kind in kinds:
         path = trained_dir / f"{kind}.msgpack" if trained_dir is not None else None
-        found = load_trained(path, cfg, kind) if path is not None and reuse else None
+        # Sources are read even where trained_dir holds a gathered run: one of them may be new.
+        found = (
+            load_trained(path, cfg, kind) if path is not None and reuse and not sources else None
+        )
         if found is not None:
             log(f"loaded {kind} ({len(found.seeds)} seeds) from {trained_dir}")
             out[kind] = found
@@ -1671,7 +1697,8 @@ def make_parser() -> argparse.ArgumentParser:
         metavar="RUN_DIR",
         help="evaluate, as one run of --seeds N, the training seeds that these runs (their "
         "--out-dir or its trained/) trained split with --train-seed on the same settings; "
-        "nothing is trained, and a missing or repeated seed or another setting is an error",
+        "nothing is trained or loaded from OUT_DIR/trained/, and a seed missing, repeated or "
+        "not asked for, or another setting, is an error",
     )
     ap.add_argument(
         "--retrain",
@@ -1687,9 +1714,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
     size = args.size or default_size()
     try:  # a bad option is one line and exit code 2, before anything is compiled
         cfg = _config_from_args(args, size)
-        own = (args.out_dir / "trained").resolve()
+        own = (args.out_dir.resolve(), (args.out_dir / "trained").resolve())
         for source in args.trained_from:
-            if trained_path(source, cfg.backbones[0]).parent.resolve() == own:
+            if Path(source).resolve() in own:
                 raise ValueError(
                     f"--trained-from: {source} is this run's own --out-dir; write the gathered "
                     "run to another one"

@@ -720,8 +720,8 @@ def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path, split_seeds)
 
 def test_split_runs_gather_into_one_run(tmp_path, split_seeds, capsys):
     """--trained-from stacks the seeds that split runs saved, as one run of all of them would
-    hold them, and refuses sources that cannot be that run's (a seed missing or twice, other
-    settings, no file, the run's own folder)."""
+    hold them, and refuses sources that cannot be that run's (a seed missing, twice or not asked
+    for, other settings or inputs, no file, one run twice, the run's own folder)."""
     import jax
 
     from lf2wb_jax import memory_bench as mb
@@ -741,16 +741,35 @@ def test_split_runs_gather_into_one_run(tmp_path, split_seeds, capsys):
             np.testing.assert_array_equal(np.asarray(g), np.concatenate([a0, a1]))
         for g, w in zip(*(jax.tree.leaves(t.params) for t in (got, both)), strict=True):
             np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=2e-4, atol=2e-6)
+    # A file of several seeds: each seed is taken from its own place in it.
+    mb.save_trained(tmp_path / "both" / "trained" / "deltanet.msgpack", two, both)
+    got = mb.gather_trained(two, "deltanet", [tmp_path / "both"])
+    for g, w in zip(*(jax.tree.leaves(t.params) for t in (got, both)), strict=True):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    assert got.final_loss == both.final_loss and got.seconds == pytest.approx(both.seconds)
+    # Inputs normalised otherwise (other training data) cannot share one evaluation.
+    from flax import serialization
+
+    blob = serialization.msgpack_restore((runs[1] / "trained" / "deltanet.msgpack").read_bytes())
+    blob["normaliser"] = jax.tree.map(lambda x: np.asarray(x) + 1, blob["normaliser"])
+    (tmp_path / "othernorm").mkdir()
+    (tmp_path / "othernorm" / "deltanet.msgpack").write_bytes(serialization.msgpack_serialize(blob))
     # get_trained gathers instead of training and saves the run under its own key.
     logs: list[str] = []
     out = mb.get_trained(two, ["deltanet"], tmp_path / "merged", logs.append, sources=runs)
     assert logs == [f"gathered deltanet training seeds [0, 1] from {runs[0]}, {runs[1]}"]
     back = mb.load_trained(tmp_path / "merged" / "deltanet.msgpack", two, "deltanet")
     assert back is not None and back.seeds == (0, 1) and back.final_loss == out[0].final_loss
+    # Given sources again, they are read again (one may have been retrained), not that file.
+    mb.get_trained(two, ["deltanet"], tmp_path / "merged", logs.append, sources=runs)
+    assert len(logs) == 2 and logs[1] == logs[0]
     # A source that cannot hold this run's seeds: each is named.
     for sources, want, message in (
         (runs[:1], two, "training seed(s) 1"),
-        ([runs[0], runs[0]], two, "training seed 0 of deltanet is in both"),
+        ([tmp_path / "both", runs[0]], two, "training seed 0 of deltanet is in both"),
+        ([runs[0], runs[0] / "trained"], two, "are one run"),
+        ([tmp_path / "both"], dataclasses.replace(cfg, seeds=1, train_seed=1), "seed(s) 0, which"),
+        ([runs[0], tmp_path / "othernorm"], two, "normalised its inputs otherwise"),
         (runs, dataclasses.replace(two, updates=3), "updates: 3 here, 2 there"),
         (runs, dataclasses.replace(two, seed=1), "seed: 1 here, 0 there"),
         ([tmp_path / "nowhere"], two, "holds no saved deltanet estimators"),
@@ -761,6 +780,7 @@ def test_split_runs_gather_into_one_run(tmp_path, split_seeds, capsys):
     for args, message in (
         (["--trained-from", str(runs[0])], "other settings than this run's"),
         (["--out-dir", str(runs[0]), "--trained-from", str(runs[0])], "own --out-dir"),
+        (["--out-dir", str(runs[0]), "--trained-from", str(runs[0] / "trained")], "own --out-dir"),
     ):
         with pytest.raises(SystemExit) as exit_:
             mb.main(["--size", "tiny", "--backbones", "deltanet", *args])
