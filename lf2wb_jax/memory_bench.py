@@ -699,12 +699,16 @@ def load_trained(path: Path, cfg: BenchConfig, kind: str) -> Trained | None:
     blob = serialization.msgpack_restore(path.read_bytes())
     if blob.get("key") != training_key(cfg, kind):
         return None
-    est = est_lib.Estimator(estimator_config(cfg.estimator, kind))
+    return _trained_from_blob(cfg, kind, blob)
+
+
+def _trained_from_blob(cfg: BenchConfig, kind: str, blob: dict) -> Trained:
+    """`Trained` from a saved blob's params [S, ...], normaliser, final_loss, seconds, seeds."""
     params = jax.tree.map(jnp.asarray, blob["params"])
     one = jax.tree.map(lambda x: x[0], params)
     return Trained(
         kind,
-        est,
+        est_lib.Estimator(estimator_config(cfg.estimator, kind)),
         params,
         nz.NormaliserState(**jax.tree.map(jnp.asarray, blob["normaliser"])),
         param_count(one),
@@ -818,26 +822,17 @@ def gather_trained(cfg: BenchConfig, kind: str, sources: Sequence[Path]) -> Trai
     them split over `--train-seed` (params stacked [S, ...] in seed order; `seconds` the
     sources' training seconds summed), as one run of `cfg.seeds` seeds would hold them."""
     by_seed = _read_sources(cfg, kind, sources)
-    params = _stack(
-        [
-            jax.tree.map(lambda x, i=i: jnp.asarray(x[i]), b["params"])
-            for _, i, b in by_seed.values()
-        ]
-    )
-    blob = next(iter(by_seed.values()))[2]
-    one = jax.tree.map(lambda x: x[0], params)
     seconds_per_file = {path: float(b["seconds"]) for path, _, b in by_seed.values()}
-    return Trained(
-        kind,
-        est_lib.Estimator(estimator_config(cfg.estimator, kind)),
-        params,
-        nz.NormaliserState(**jax.tree.map(jnp.asarray, blob["normaliser"])),
-        param_count(one),
-        backbone_param_count(one),
-        tuple(float(b["final_loss"][i]) for _, i, b in by_seed.values()),
-        sum(seconds_per_file.values()),
-        cfg.training_seeds(),
-    )
+    merged = {  # the blob one run of all these seeds would have saved
+        "params": _stack(
+            [jax.tree.map(lambda x, i=i: x[i], b["params"]) for _, i, b in by_seed.values()]
+        ),
+        "normaliser": next(iter(by_seed.values()))[2]["normaliser"],
+        "final_loss": [b["final_loss"][i] for _, i, b in by_seed.values()],
+        "seconds": sum(seconds_per_file.values()),
+        "seeds": list(by_seed),
+    }
+    return _trained_from_blob(cfg, kind, merged)
 
 
 def make_eval_window(est: Any) -> Callable:
