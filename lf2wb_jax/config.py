@@ -105,6 +105,13 @@ class TrainConfig:
                 f"estimator.map_shape={tuple(self.estimator.map_shape)} must equal the env's map "
                 f"shape {env_map} (from env.map)"
             )
+        bound = self.ppo.action_bound
+        if bound is not None and bound != self.env.control.action_clip:
+            raise ValueError(
+                f"ppo.action_bound={bound} must equal env.control.action_clip="
+                f"{self.env.control.action_clip} or be None (the env's clip; the bounds loss "
+                "pulls the actor's mean back inside it)"
+            )
         if self.estimator.max_depth != self.env.camera.max_range:
             raise ValueError(
                 f"estimator.max_depth={self.estimator.max_depth} must equal "

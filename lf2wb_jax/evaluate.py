@@ -14,7 +14,9 @@ so several runs meet the same lanes, speeds and randomised physics.
 A trial succeeds when it runs the whole protocol without termination and its backward travel
 reaches 90% of the commanded backward distance (`protocols.success`). Reported per cell: success
 rate with its 95% interval, backward-phase body/leg collisions with the terrain, termination
-causes, and the estimator's backward-phase map RMSE (pooled over steps before any fall).
+causes, the estimator's backward-phase map RMSE (pooled over steps before any fall), and where
+failures happen: falls going forward and walking back, and the backward travel over the
+commanded distance (a policy that falls going forward has not yet been tested on its memory).
 `--zero-memory-at-switch` also runs every cell's trials with the estimator state reset to its
 initial state at the first backward step (any backbone) and reports that beside the normal run;
 `--tracking` also runs each protocol on flat lanes and reports mean |v_x - v_cmd| per phase.
@@ -202,6 +204,12 @@ class Cell:
     collision_steps: np.ndarray  # int [N] backward steps with contact
     causes: np.ndarray  # int [N] termination cause (0: none)
     rmse: np.ndarray  # [N, T] estimator map RMSE, NaN after a termination
+    fell_forward: np.ndarray  # bool [N]: terminated in the forward phase (never walked back)
+    fell_backward: np.ndarray  # bool [N]: terminated in the backward phase
+    # float [N]: backward travel up to the end of the trial (or its fall) over the commanded
+    # backward distance; NaN for a trial that fell before the switch, where no backward distance
+    # was commanded, or where the fall left a non-finite position (a physics blow-up)
+    backward_fraction: np.ndarray
     zeroed: Cell | None = None  # the same trials with the memory zeroed at the switch, if run
 
     @property
@@ -223,16 +231,32 @@ class Cell:
         """Estimator map RMSE pooled over backward steps before any termination (m)."""
         return P.pooled_rmse(self.rmse[:, self.forward_steps :])
 
+    def fall_rates(self) -> tuple[float, float]:
+        """Percent of trials that fell (or made a forbidden contact) going forward, walking back."""
+        return 100.0 * float(self.fell_forward.mean()), 100.0 * float(self.fell_backward.mean())
+
+    def mean_backward_fraction(self) -> float:
+        """Mean backward travel / commanded distance over the trials that reached the switch."""
+        reached = self.backward_fraction[~self.fell_forward]
+        return float(np.nanmean(reached)) if np.isfinite(reached).any() else float("nan")
+
 
 def cell_from_records(
     protocol: P.Protocol, delta: float, sched: P.Schedule, rec: dict, dt: float
 ) -> Cell:
     """Outcomes of one cell from the rollout records (host arrays [N, T])."""
     n_f = sched.forward_steps
-    success = P.success(rec["terminated"], rec["x"], rec["cmd_vx"], n_f, dt)
+    terminated = np.asarray(rec["terminated"], bool)
+    success = P.success(terminated, rec["x"], rec["cmd_vx"], n_f, dt)
     backward = np.arange(rec["x"].shape[1]) >= n_f
     coll = rec["collision"] & backward[None, :]
     rmse = np.where(rec["alive"], rec["rmse"], np.nan)
+    fell_forward = terminated[:, :n_f].any(axis=1)
+    # Where the trial ended: its terminating step (x after that step), else the last step.
+    last = np.where(terminated.any(axis=1), terminated.argmax(axis=1), terminated.shape[1] - 1)
+    x = np.asarray(rec["x"], np.float64)
+    travelled = x[:, n_f - 1] - np.take_along_axis(x, last[:, None], axis=1)[:, 0]
+    commanded = P.commanded_backward_distance(rec["cmd_vx"], n_f, dt)
     return Cell(
         protocol,
         delta,
@@ -242,6 +266,9 @@ def cell_from_records(
         coll.sum(axis=1),
         rec["cause"].max(axis=1),
         rmse,
+        fell_forward,
+        terminated[:, n_f:].any(axis=1),
+        np.where(fell_forward | (commanded <= 0), np.nan, travelled / np.maximum(commanded, 1e-9)),
     )
 
 
@@ -437,10 +464,12 @@ def evaluate_policy(
             rec = runner.trials(rollout, key, di, lanes, label=label)
             cell = cell_from_records(protocol, delta, sched, rec, env.dt)
             rate, lo, hi = cell.rate()
+            fell_fwd, fell_bwd = cell.fall_rates()
             line = (
                 f"  {protocol.label} delta={delta:g}: success {rate:.1f}% [{lo:.1f}, {hi:.1f}], "
                 f"backward collisions {cell.collision_rate():.1f}%, backward RMSE "
-                f"{cell.backward_rmse():.3f} m"
+                f"{cell.backward_rmse():.3f} m, fell going forward {fell_fwd:.1f}% / walking "
+                f"back {fell_bwd:.1f}%"
             )
             if cfg.zero_memory_at_switch:
                 rec = runner.trials(
@@ -495,6 +524,11 @@ def evaluate_tracking(
 def _fmt_rate(cell: Cell) -> str:
     rate, lo, hi = cell.rate()
     return f"{rate:.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def _fmt_where(cell: Cell) -> str:
+    fwd, bwd = cell.fall_rates()
+    return f"{fwd:.1f} / {bwd:.1f} / {cell.mean_backward_fraction():.2f}"
 
 
 def _fmt_mean_sd(stats: tuple[float, float, int]) -> str:
@@ -557,6 +591,11 @@ def write_tables(
         paper_table(rows, lambda c: f"{c.collision_rate():.1f}"),
         "\nEstimator backward-phase map RMSE (m, before any fall):\n",
         paper_table(rows, lambda c: f"{c.backward_rmse():.3f}"),
+        "\nWhere trials end: % of all trials ended by a fall or a forbidden contact going "
+        "forward / walking back, and the backward travel up to the end of the trial (or its "
+        "fall) over the commanded backward distance, mean over the trials that reached the "
+        "switch, successes included (success needs >= 0.9 and no fall):\n",
+        paper_table(rows, _fmt_where),
     ]
     zeroed = all(c.zeroed is not None for _, cells in rows for c in cells)
     if zeroed:
@@ -584,7 +623,8 @@ def write_tables(
         w.writerow(["run", "protocol", "forward_s", "backward_s", "delta", "trials", "successes",
                     "success_pct", "ci_low_pct", "ci_high_pct", "backward_collision_pct",
                     "mean_backward_collision_steps", "backward_rmse_m",
-                    *[f"terminated_{c}" for c in CAUSES[1:]], "zeroed_successes",
+                    *[f"terminated_{c}" for c in CAUSES[1:]], "fell_forward_pct",
+                    "fell_backward_pct", "mean_backward_fraction", "zeroed_successes",
                     "zeroed_success_pct", "zeroed_ci_low_pct", "zeroed_ci_high_pct",
                     "zeroed_backward_rmse_m", "device"])  # fmt: skip
         for label, cells in rows:
@@ -600,7 +640,8 @@ def write_tables(
                             c.delta, c.n, int(c.success.sum()), f"{rate:.2f}", f"{lo:.2f}",
                             f"{hi:.2f}", f"{c.collision_rate():.2f}",
                             f"{c.collision_steps.mean():.2f}", f"{c.backward_rmse():.5f}",
-                            *causes, *z, device])  # fmt: skip
+                            *causes, *[f"{v:.2f}" for v in c.fall_rates()],
+                            f"{c.mean_backward_fraction():.4f}", *z, device])  # fmt: skip
     # An earlier evaluation's tracking table would otherwise sit beside tables it does not match.
     (out_dir / f"{stem}_tracking.csv").unlink(missing_ok=True)
     if tracking:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
@@ -72,6 +73,15 @@ class PPOConfig:
     value_coef: float = 1.0  # c_V
     entropy_coef: float = 0.01  # c_H
     clip_value_loss: bool = True  # rsl_rl's clipped value loss
+    # A penalty on the actor's mean beyond +-action_bound (rl_games' bounds loss):
+    # coef x mean over samples of sum over joints of relu(|mu| - bound)^2. The env clips actions
+    # at env.control.action_clip, so a mean past it changes nothing the robot does; without a
+    # pull back it drifts (session 23: means of 50-85 before falls) and those few samples carry
+    # the mean KL that holds the adaptive rate at its floor. 0: off (the lineage so far).
+    bounds_loss_coef: float = 0.0
+    # The bound (action units): None takes env.control.action_clip in the trainer
+    # (`train.ppo_config`); a PPOConfig used on its own reads None as no bound.
+    action_bound: float | None = None
     normalize_advantages: bool = True  # over the whole window (global batch)
     learning_rate: float = 1e-3
     lr_schedule: Literal["fixed", "adaptive"] = "adaptive"
@@ -81,7 +91,13 @@ class PPOConfig:
     # estimator's own fixed-rate steps, through the latent it feeds the actor, which no cut of
     # the actor's rate undoes: measured, they alone gave KL 0.039 per update and the "policy"
     # rule cut the rate to lr_min within one update; docs/training.md, session 7). Both logged.
-    schedule_kl: Literal["policy", "actor"] = "actor"
+    # "actor_bounded": the actor's KL with both means clipped to +-action_bound first, a proxy
+    # for the change the env's clip lets through: a mean moving from 430 to 400 is no change to
+    # the robot, and at iteration 241 0.4% of the rollout's samples had such means (session 23).
+    # It under-counts moves of a mean within a few std past the bound (the env clips the sampled
+    # action, so there the share of samples at the clip still changes). Needs actor_input
+    # "rollout" (there the actor's KL is the ratio's own).
+    schedule_kl: Literal["policy", "actor", "actor_bounded"] = "actor"
     # What the actor reads during the update: "rollout", the estimator outputs the rollout
     # computed (stored in the window), with the replayed estimator's gradient passed straight
     # through (forward: the rollout's value; backward: d/d(replay)); or "replay", the outputs of
@@ -135,7 +151,14 @@ class PPOConfig:
             value = getattr(self, name)
             if not value > 0.0:
                 raise ValueError(f"ppo.{name} must be > 0, got {value!r}")
-        for name in ("value_coef", "entropy_coef", "est_coef", "map_coef", "vel_coef"):
+        for name in (
+            "value_coef",
+            "entropy_coef",
+            "est_coef",
+            "map_coef",
+            "vel_coef",
+            "bounds_loss_coef",
+        ):
             value = getattr(self, name)
             if not value >= 0.0:
                 raise ValueError(f"ppo.{name} must be >= 0, got {value!r}")
@@ -148,13 +171,21 @@ class PPOConfig:
             raise ValueError(f"ppo.max_grad_norm must be > 0, got {self.max_grad_norm!r}")
         if not self.obs_clip > 0.0:
             raise ValueError(f"ppo.obs_clip must be > 0, got {self.obs_clip!r}")
+        if self.action_bound is not None and not self.action_bound > 0.0:
+            raise ValueError(f"ppo.action_bound must be > 0 or None, got {self.action_bound!r}")
         if self.actor_input not in ("rollout", "replay"):
             raise ValueError(
                 f"ppo.actor_input must be 'rollout' or 'replay', got {self.actor_input!r}"
             )
-        if self.schedule_kl not in ("policy", "actor"):
+        if self.schedule_kl not in ("policy", "actor", "actor_bounded"):
             raise ValueError(
-                f"ppo.schedule_kl must be 'policy' or 'actor', got {self.schedule_kl!r}"
+                "ppo.schedule_kl must be 'policy', 'actor' or 'actor_bounded', got "
+                f"{self.schedule_kl!r}"
+            )
+        if self.schedule_kl == "actor_bounded" and self.actor_input != "rollout":
+            raise ValueError(
+                "ppo.schedule_kl='actor_bounded' needs ppo.actor_input='rollout', got "
+                f"{self.actor_input!r}"
             )
         if self.lr_min > self.lr_max:
             raise ValueError(f"ppo.lr_min ({self.lr_min}) must be <= ppo.lr_max ({self.lr_max})")
@@ -253,6 +284,32 @@ def ppo_loss_terms(
         entropy=jnp.mean(entropy),
         clip_fraction=jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32)),
     )
+
+
+def action_bound(cfg: PPOConfig) -> float:
+    """The bound of the bounds loss and the bounded KLs (action units); inf where unset."""
+    return math.inf if cfg.action_bound is None else float(cfg.action_bound)
+
+
+def bounds_loss(mean: jax.Array, bound: float) -> jax.Array:
+    """Mean over samples of sum over the last axis of relu(|mean| - bound)^2 ([..., A] -> [])."""
+    excess = jnp.maximum(jnp.abs(mean) - bound, 0.0)
+    return jnp.mean(jnp.sum(jnp.square(excess), axis=-1))
+
+
+def bounded_gaussian_kl(
+    mean_old: jax.Array,
+    log_std_old: jax.Array,
+    mean_new: jax.Array,
+    log_std_new: jax.Array,
+    bound: float,
+) -> jax.Array:
+    """KL(old || new) with both means clipped to +-bound first, summed over actions [.., A] ->
+    [..]: a proxy for the change the env's action clip lets through (two means far past the same
+    bound act alike, so only the std term is left; moves within a few std past it are
+    under-counted)."""
+    clip = functools.partial(jnp.clip, min=-bound, max=bound)
+    return gaussian_kl(clip(mean_old), log_std_old, clip(mean_new), log_std_new)
 
 
 def adapt_learning_rate(lr: jax.Array, kl: jax.Array, cfg: PPOConfig) -> jax.Array:
@@ -608,13 +665,19 @@ def minibatch_loss(
         est_out, map_target, priv["base_vel"], cfg.map_coef, cfg.vel_coef
     )
     map_mse, vel_mse = est_terms["map_mse"], est_terms["vel_mse"]
+    bound = bounds_loss(mean, action_bound(cfg))
     total = (
         terms.policy
         + cfg.value_coef * terms.value
         - cfg.entropy_coef * terms.entropy
         + cfg.est_coef * est_loss
+        + cfg.bounds_loss_coef * bound
     )
     kl = jnp.mean(gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std))
+    bound_ = action_bound(cfg)
+    kl_bounded = jnp.mean(
+        bounded_gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std, bound_)
+    )
     aux = {
         "loss/total": total,
         "loss/policy": terms.policy,
@@ -623,7 +686,9 @@ def minibatch_loss(
         "loss/estimator": est_loss,
         "loss/map_mse": map_mse,
         "loss/vel_mse": vel_mse,
+        "loss/bounds": bound,
         "ppo/kl": kl,
+        "ppo/kl_bounded": kl_bounded,
         "ppo/clip_fraction": terms.clip_fraction,
     }
     if batch.rollout_est is not None:
@@ -631,11 +696,13 @@ def minibatch_loss(
         rollout = cfg.actor_input == "rollout"
         aux["ppo/kl_actor"] = kl if rollout else frozen_actor_kl(params, nets, nobs, batch)
         # The whole policy's drift, the estimator's steps included, whichever input trains.
-        aux["ppo/kl_replay"] = (
-            frozen_actor_kl(params, nets, nobs, batch, (est_out.map, est_out.base_vel))
-            if rollout
-            else kl
-        )
+        if rollout:
+            replayed = (est_out.map, est_out.base_vel)
+            aux["ppo/kl_replay"], aux["ppo/kl_replay_bounded"] = frozen_actor_kls(
+                params, nets, nobs, batch, replayed, bound_
+            )
+        else:
+            aux["ppo/kl_replay"], aux["ppo/kl_replay_bounded"] = kl, kl_bounded
     return total, aux
 
 
@@ -665,12 +732,24 @@ def frozen_actor_kl(
     changed, without the estimator's steps (which move the policy through the latent whatever
     the actor's rate); the replayed outputs give the whole policy's drift.
     """
+    return frozen_actor_kls(params, nets, nobs, batch, est, math.inf)[0]
+
+
+def frozen_actor_kls(
+    params: Any, nets: Networks, nobs: dict, batch: Batch, est: Any, bound: float
+) -> tuple[jax.Array, jax.Array]:
+    """`frozen_actor_kl` and the same with both means clipped to +-bound (`bounded_gaussian_kl`),
+    [] each, from one actor pass."""
     est_map, est_vel = jax.lax.stop_gradient(batch.rollout_est if est is None else est)
     mean, log_std = nets.actor_critic.actor(
         jax.lax.stop_gradient(params["actor_critic"]), est_map, est_vel, nobs["proprio"]
     )
     log_std = jnp.broadcast_to(log_std, mean.shape)
-    return jnp.mean(gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std))
+    old = (batch.action_mean, batch.action_log_std)
+    return (
+        jnp.mean(gaussian_kl(*old, mean, log_std)),
+        jnp.mean(bounded_gaussian_kl(*old, mean, log_std, bound)),
+    )
 
 
 PARTS = ("estimator", "actor_critic")  # the parameter subtrees, each clipped and stepped apart
@@ -778,7 +857,12 @@ def optimise_window(
         # Local minibatch shares are equal, so the mean of local means is the global mean.
         grads = _reduce(grads, axis_name)
         aux = _reduce(aux, axis_name)
-        schedule_kl = aux["ppo/kl_actor"] if cfg.schedule_kl == "actor" else aux["ppo/kl"]
+        if cfg.schedule_kl == "actor":
+            schedule_kl = aux["ppo/kl_actor"]
+        elif cfg.schedule_kl == "actor_bounded":  # under "rollout": the actor's own, clipped
+            schedule_kl = aux["ppo/kl_bounded"]
+        else:
+            schedule_kl = aux["ppo/kl"]
         lr = adapt_learning_rate(lr, schedule_kl, cfg)
         updates, opt_state = tx.update(grads, opt_state, params)
         params = apply_updates(params, updates, lr, cfg)
@@ -800,6 +884,13 @@ def optimise_window(
         _sgd_step, (state.params, state.opt_state, state.learning_rate), slots
     )
     metrics = {k: jnp.mean(v) for k, v in aux.items()}
+    # How far the rollout's action means reach past the env's clip (see `bounds_loss_coef`).
+    beyond = jnp.any(jnp.abs(window.action_mean) > action_bound(cfg), axis=-1)
+    metrics["ppo/mean_beyond_bound"] = _reduce(jnp.mean(beyond.astype(jnp.float32)), axis_name)
+    absmax = jnp.max(jnp.abs(window.action_mean))
+    metrics["ppo/action_mean_absmax"] = (
+        absmax if axis_name is None else jax.lax.pmax(absmax, axis_name)
+    )
     # The first minibatch is replayed at the rollout's own parameters, so its KL and clip
     # fraction measure how far the replay (chunkwise `sequence`, other batch shapes, TF32 on a
     # GPU) is from the rollout (`step`): 0 on a CPU. A floor here, not the update, is what would

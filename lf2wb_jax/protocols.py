@@ -281,10 +281,18 @@ def success(
             f"trajectory of {terminated.shape[-1]} steps has no backward phase "
             f"(forward_steps={forward_steps})"
         )
-    cmd = np.asarray(commanded_vx, np.float64)[..., forward_steps:]
-    commanded_distance = np.sum(np.maximum(-cmd, 0.0), axis=-1) * dt
+    commanded_distance = commanded_backward_distance(commanded_vx, forward_steps, dt)
     travelled = backward_travel(x, forward_steps)
     return (~terminated.any(axis=-1)) & (travelled >= fraction * commanded_distance)
+
+
+def commanded_backward_distance(
+    commanded_vx: np.ndarray, forward_steps: int, dt: float = CONTROL_DT
+) -> np.ndarray:
+    """Commanded backward distance, metres [...]: the sum over the backward phase of
+    max(-v_cmd, 0) dt, from commanded_vx [..., T] (m/s, negative when backward)."""
+    cmd = np.asarray(commanded_vx, np.float64)[..., forward_steps:]
+    return np.sum(np.maximum(-cmd, 0.0), axis=-1) * dt
 
 
 # ----------------------------------------------------------------------------- intervals

@@ -15,6 +15,7 @@ see lf2wb_jax/checkpoint.py). `--resume` continues from whichever of the two is 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as _dt
 import functools
 import json
@@ -112,6 +113,13 @@ def build_envs(cfg: TrainConfig, num_shards: int) -> tuple[Any, Any]:
     return wrap_for_training(base, n), wrap_for_training(base, n // num_shards)
 
 
+def ppo_config(cfg: TrainConfig) -> ppo.PPOConfig:
+    """The PPO config the trainer runs: `ppo.action_bound` None becomes the env's action clip."""
+    if cfg.ppo.action_bound is not None:
+        return cfg.ppo
+    return dataclasses.replace(cfg.ppo, action_bound=float(cfg.env.control.action_clip))
+
+
 def build_trainer(
     cfg: TrainConfig,
     env: Any | None = None,
@@ -136,7 +144,7 @@ def build_trainer(
     if nets is None:
         nets = build_networks(cfg, env.action_size)
     init_fn, update_fn = ppo.make_train_step(
-        cfg.ppo,
+        ppo_config(cfg),
         env,
         nets.estimator,
         nets.actor_critic,

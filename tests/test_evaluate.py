@@ -160,6 +160,13 @@ def test_evaluate_run_counts_crafted_outcomes(tiny_run_dir):
     # RMSE traces stop where a trial terminated (step 12 is after the switch at step 10).
     assert np.isnan(cells[0].rmse[2, 12:]).all() and np.isfinite(cells[0].rmse[2, :12]).all()
     assert np.isfinite(cells[1].rmse).all()
+    # Where they failed: lane 2 falls at the 12th step, 2 steps after the switch, having covered
+    # 2 of the 10 commanded steps back; lane 1 walks back half way; nothing falls going forward.
+    np.testing.assert_array_equal(cells[0].fell_forward, np.zeros(6, bool))
+    np.testing.assert_array_equal(cells[0].fell_backward, lanes == 2)
+    np.testing.assert_allclose(cells[0].backward_fraction, [1.0, 0.5, 0.2] * 2, rtol=1e-5)
+    np.testing.assert_allclose(cells[1].backward_fraction, [1.0, 0.5, 1.0] * 2, rtol=1e-5)
+    assert cells[0].fall_rates() == pytest.approx((0.0, 100 / 3))
 
 
 def test_main_writes_the_promised_files_side_by_side(tiny_run_dir, tmp_path, monkeypatch):
@@ -190,8 +197,12 @@ def test_main_writes_the_promised_files_side_by_side(tiny_run_dir, tmp_path, mon
     assert [int(r["successes"]) for r in rows] == [1, 2, 1, 2] and {r["trials"] for r in rows} == {
         "3"
     }
+    # Lane 2 falls 2 steps after the switch (level 0 only); lane 1 walks back half way.
+    assert [r["fell_backward_pct"] for r in rows] == ["33.33", "0.00"] * 2
+    assert [r["mean_backward_fraction"] for r in rows] == ["0.5667", "0.8333"] * 2
     md = paths["markdown"].read_text()
-    assert "P1 δ=0.2" in md and "33.3 [" in md and "66.7 [" in md and md.count("(second_run)") == 3
+    assert "P1 δ=0.2" in md and "33.3 [" in md and "66.7 [" in md and md.count("(second_run)") == 4
+    assert "| deltanet (second_run) | 0.0 / 33.3 / 0.57 | 0.0 / 0.0 / 0.83 |" in md
     assert (out / "comparison_rmse.png").stat().st_size > 0
 
 
@@ -301,6 +312,34 @@ def test_zero_memory_at_switch_equals_a_reset_at_the_switch(kind):
     np.testing.assert_array_equal(
         cell.zeroed.success, cell.success
     )  # the crafted env ignores actions
+
+
+def test_where_trials_fail_from_records():
+    sched = P.Protocol("T", 0.1, 0.1).schedule()  # 5 + 5 steps of 0.02 s
+    protocol = sched.protocol
+    cmd = np.where(np.arange(10) < 5, 0.5, -0.5)[None].repeat(3, 0)  # 0.05 m commanded back
+    x = np.cumsum(np.where(np.arange(10) < 5, 0.01, -0.01), dtype=float)[None].repeat(3, 0)
+    terminated = np.zeros((3, 10), bool)
+    terminated[1, 2] = True  # trial 1 falls going forward
+    terminated[2, 7] = True  # trial 2 falls walking back, 3 of 5 backward steps done
+    x[2, 8:] = 9.0  # where a fallen robot lies later does not count
+    alive = ~np.maximum.accumulate(np.roll(terminated, 1, axis=1), axis=1)
+    rec = {
+        "terminated": terminated,
+        "x": x,
+        "cmd_vx": cmd,
+        "collision": np.zeros((3, 10), bool),
+        "alive": alive,
+        "rmse": np.ones((3, 10)),
+        "cause": terminated.astype(int) * 2,
+    }
+    cell = E.cell_from_records(protocol, 0.2, sched, rec, 0.02)
+    np.testing.assert_array_equal(cell.success, [True, False, False])
+    np.testing.assert_array_equal(cell.fell_forward, [False, True, False])
+    np.testing.assert_array_equal(cell.fell_backward, [False, False, True])
+    np.testing.assert_allclose(cell.backward_fraction, [1.0, np.nan, 0.6], rtol=1e-9)
+    assert cell.fall_rates() == pytest.approx((100 / 3, 100 / 3))
+    assert cell.mean_backward_fraction() == pytest.approx(0.8)  # over the two that reached it
 
 
 def test_tracking_error_per_phase_from_records():

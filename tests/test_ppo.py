@@ -142,6 +142,59 @@ def test_gaussian_log_prob_entropy_kl_match_closed_forms():
     )
 
 
+def test_bounds_loss_matches_numpy_and_pulls_only_past_the_bound():
+    rng = np.random.default_rng(3)
+    mean = rng.normal(scale=6.0, size=(7, 5, 4)).astype(np.float32)
+    bound = 5.0
+    ref = 0.0
+    for v in mean.reshape(-1, 4):  # per sample: sum over joints of the squared excess
+        ref += sum(max(abs(x) - bound, 0.0) ** 2 for x in v)
+    ref /= 35
+    got, grad = jax.value_and_grad(ppo.bounds_loss)(jnp.asarray(mean), bound)
+    assert float(got) == pytest.approx(ref, rel=1e-5)
+    inside = np.abs(mean) <= bound
+    assert inside.any() and (~inside).any()
+    np.testing.assert_array_equal(np.asarray(grad)[inside], 0.0)
+    # Outside, the gradient points away from zero, so a descent step moves the mean back in.
+    expect = 2.0 * np.sign(mean) * (np.abs(mean) - bound) / 35
+    np.testing.assert_allclose(np.asarray(grad)[~inside], expect[~inside], rtol=1e-5)
+
+
+def test_bounded_kl_counts_only_what_the_clip_lets_through():
+    log_std_old, log_std_new = np.log([0.5, 0.6]), np.log([0.4, 0.6])
+
+    def ref(mo, mn, b):  # KL of the two diagonal Gaussians after clipping both means, by hand
+        total = 0.0
+        for a, c, so, sn in zip(mo, mn, np.exp(log_std_old), np.exp(log_std_new), strict=True):
+            a, c = min(max(a, -b), b), min(max(c, -b), b)
+            total += np.log(sn / so) + (so**2 + (a - c) ** 2) / (2 * sn**2) - 0.5
+        return total
+
+    cases = [([1.0, -2.0], [1.5, -1.0]), ([430.0, -9.0], [400.0, -6.0]), ([4.0, 0.0], [7.0, 0.0])]
+    for mo, mn in cases:
+        got = ppo.bounded_gaussian_kl(
+            jnp.asarray(mo),
+            jnp.asarray(log_std_old),
+            jnp.asarray(mn),
+            jnp.asarray(log_std_new),
+            5.0,
+        )
+        assert float(got) == pytest.approx(ref(mo, mn, 5.0), rel=1e-5)
+
+    def ours(mo, mn):
+        args = (jnp.asarray(mo), jnp.asarray(log_std_old), jnp.asarray(mn))
+        return float(ppo.bounded_gaussian_kl(*args, jnp.asarray(log_std_new), 5.0))
+
+    # Both means past the same bound: only the std's change is left, as with equal means.
+    assert ours([430.0, -9.0], [400.0, -6.0]) == pytest.approx(ours([0.0, 0.0], [0.0, 0.0]))
+    # Inside the bound it is the plain KL.
+    plain = ac_lib.gaussian_kl(
+        jnp.asarray([1.0, -2.0]), jnp.asarray(log_std_old), jnp.asarray([1.5, -1.0]),
+        jnp.asarray(log_std_new),
+    )  # fmt: skip
+    assert ours([1.0, -2.0], [1.5, -1.0]) == pytest.approx(float(plain), rel=1e-6)
+
+
 def test_adaptive_learning_rate_follows_rsl_rl_rule():
     cfg = ppo.PPOConfig(desired_kl=0.01, lr_min=1e-5, lr_max=1e-2)
     lr = jnp.asarray(1e-3)
@@ -237,6 +290,8 @@ def test_minibatch_assignment_is_device_count_independent():
         ("lr_schedule", "cosine"),
         ("schedule_kl", "both"),
         ("num_envs", 7),
+        ("bounds_loss_coef", -1.0),
+        ("action_bound", 0.0),
     ],
 )
 def test_ppo_config_rejects_bad_values(field, value):
@@ -394,6 +449,19 @@ def test_actor_kl_leaves_out_the_estimators_steps(two_windows, replay, actor_inp
     assert float(actor_moved["ppo/kl_actor"]) > 1e-4
     np.testing.assert_allclose(actor_moved["ppo/kl_actor"], actor_moved["ppo/kl"], rtol=1e-5)
     np.testing.assert_allclose(actor_moved["ppo/kl_replay"], actor_moved["ppo/kl"], rtol=1e-5)
+    # Clipped means: never more than the plain KL (the clip is 1-Lipschitz), equal when no mean
+    # reaches the bound, less when the bound cuts into them.
+    for moved in (est_moved, actor_moved):
+        for plain, bounded in (
+            ("ppo/kl", "ppo/kl_bounded"),
+            ("ppo/kl_replay", "ppo/kl_replay_bounded"),
+        ):
+            np.testing.assert_allclose(moved[bounded], moved[plain], rtol=1e-5, atol=1e-9)
+    narrow = dataclasses.replace(cfg, action_bound=1e-4)
+    cut = jax.jit(lambda p: ppo.minibatch_loss(p, narrow, nets, state1.normaliser, batch)[1])(
+        _nudged(state1.params, "estimator", 0.3, 1)
+    )
+    assert float(cut["ppo/kl_replay_bounded"]) < 0.5 * float(cut["ppo/kl_replay"])
 
 
 def test_rollout_actor_input_passes_the_policy_gradient_to_the_estimator(two_windows, replay):
@@ -428,6 +496,58 @@ def test_rollout_actor_input_passes_the_policy_gradient_to_the_estimator(two_win
     np.testing.assert_allclose(
         flat["rollout_no_pg"], cfg.est_coef * flat["est_only"], rtol=1e-5, atol=1e-8
     )
+
+
+def test_bounds_loss_in_the_update_and_the_saturation_metrics(two_windows):
+    """The rollout's saturation metrics against the window's stored means; a bounds loss with a
+    weight pulls the actor's means towards the bound during the update, none leaves them."""
+    import dataclasses
+
+    cfg, nets, _, state1, _, w2 = two_windows
+    means = np.asarray(w2.action_mean)
+    bound = float(np.median(np.abs(means)))  # about half of the samples have a joint past it
+    last_value = jnp.zeros(w2.reward.shape[1])
+    losses = {}
+    for coef in (0.0, 30.0):
+        run = dataclasses.replace(cfg, action_bound=bound, bounds_loss_coef=coef)
+        _, metrics = jax.jit(
+            lambda s, w, run=run: ppo.optimise_window(run, nets, s, w, last_value)
+        )(state1, w2)
+        beyond = (np.abs(means) > bound).any(axis=-1).mean()
+        assert float(metrics["ppo/mean_beyond_bound"]) == pytest.approx(beyond, abs=1e-6)
+        assert float(metrics["ppo/action_mean_absmax"]) == pytest.approx(np.abs(means).max())
+        losses[coef] = float(metrics["loss/bounds"])  # mean over the update's minibatch steps
+    assert 0.0 < losses[30.0] < 0.9 * losses[0.0]
+
+
+def test_schedule_kl_actor_bounded_is_the_actor_rule_inside_the_bound(two_windows):
+    """With a bound no mean reaches, "actor_bounded" is "actor" bit for bit; with one that every
+    mean is past, the means' moves leave its KL and the schedule no longer cuts the rate."""
+    import dataclasses
+
+    cfg, nets, _, state1, _, w2 = two_windows
+    last_value = jnp.zeros(w2.reward.shape[1])
+    base = dataclasses.replace(cfg, learning_rate=1e-2, desired_kl=2e-3, lr_max=1.5e-2)
+    state = state1._replace(learning_rate=jnp.asarray(1e-2, jnp.float32))
+    out = {}
+    for name, mode, bound in (
+        ("actor", "actor", 1e9),
+        ("wide", "actor_bounded", 1e9),
+        ("narrow", "actor_bounded", 1e-9),
+    ):
+        run = dataclasses.replace(base, schedule_kl=mode, action_bound=bound)
+        out[name] = jax.jit(lambda s, w, run=run: ppo.optimise_window(run, nets, s, w, last_value))(
+            state, w2
+        )
+    (a_state, a_m), (w_state, _), (n_state, n_m) = out["actor"], out["wide"], out["narrow"]
+    np.testing.assert_allclose(a_m["ppo/kl_bounded"], a_m["ppo/kl_actor"], rtol=1e-6)
+    assert float(w_state.learning_rate) == float(a_state.learning_rate) < 1e-2  # cut
+    np.testing.assert_array_equal(ravel_pytree(w_state.params)[0], ravel_pytree(a_state.params)[0])
+    # Every mean clipped to ~0: the KL left is the std's, far below the means' share.
+    assert float(n_m["ppo/kl_bounded"]) < 0.1 * float(n_m["ppo/kl_actor"])
+    assert float(n_state.learning_rate) == pytest.approx(1.5e-2)  # raised to lr_max, never cut
+    with pytest.raises(ValueError, match="actor_bounded.*actor_input='rollout'"):
+        ppo.PPOConfig(schedule_kl="actor_bounded", actor_input="replay")
 
 
 def test_schedule_kl_actor_ignores_the_estimator_drift(two_windows):

@@ -72,6 +72,9 @@ def test_success_on_crafted_trajectories():
     x, cmd = _walk(sched)
     assert P.success(none, x, cmd, n_f)
     np.testing.assert_allclose(P.backward_travel(x, n_f), 0.5 * 50 * 0.02, rtol=1e-12)
+    # Commanded: 0.5 m/s for 50 steps of 0.02 s; a forward command in that phase adds nothing.
+    np.testing.assert_allclose(P.commanded_backward_distance(cmd, n_f), 0.5, rtol=1e-12)
+    assert P.commanded_backward_distance(np.abs(cmd), n_f) == 0.0
     # A termination anywhere (forward phase included) fails the trial.
     for t in (3, n_f - 1, n_f, T - 1):
         term = none.copy()

@@ -18,7 +18,14 @@ import pytest
 from lf2wb_jax import checkpoint as ckpt
 from lf2wb_jax import config as C
 from lf2wb_jax import ppo
-from lf2wb_jax.train import CHECKPOINT_DIR, COMPACT_DIR, TrainingDiverged, read_metrics, train
+from lf2wb_jax.train import (
+    CHECKPOINT_DIR,
+    COMPACT_DIR,
+    TrainingDiverged,
+    ppo_config,
+    read_metrics,
+    train,
+)
 from tests.fixtures_train import fake_train_config, fast_call
 
 REPO = Path(__file__).resolve().parents[1]
@@ -146,6 +153,12 @@ def test_bad_input_fails_before_compute(fake_trainer, tmp_path):
         C.make_config("tiny", overrides={"ppo.gamma": 1.5})
     with pytest.raises(ValueError, match="map_shape"):
         C.make_config("tiny", overrides={"estimator.map_shape": (3, 3)})
+    with pytest.raises(ValueError, match="ppo.action_bound=3.0 must equal env.control.action_clip"):
+        C.make_config("tiny", overrides={"ppo.action_bound": 3.0})
+    # Unset, the bound is the env's clip, whatever the clip is set to.
+    assert ppo_config(C.make_config("tiny")).action_bound == 5.0
+    clip3 = C.make_config("tiny", overrides={"env.control.action_clip": 3.0})
+    assert clip3.ppo.action_bound is None and ppo_config(clip3).action_bound == 3.0
     with pytest.raises(SystemExit):
         C.parse_args(["--preset", "tiny", "--ppo.no-such-field", "1"])
     # A checkpoint from another config: refused when resuming, before anything is built.
