@@ -254,8 +254,7 @@ def cell_from_records(
     fell_forward = terminated[:, :n_f].any(axis=1)
     # Where the trial ended: its terminating step (x after that step), else the last step.
     last = np.where(terminated.any(axis=1), terminated.argmax(axis=1), terminated.shape[1] - 1)
-    x = np.asarray(rec["x"], np.float64)
-    travelled = x[:, n_f - 1] - np.take_along_axis(x, last[:, None], axis=1)[:, 0]
+    travelled = P.backward_travel(rec["x"], n_f, end=last)
     commanded = P.commanded_backward_distance(rec["cmd_vx"], n_f, dt)
     return Cell(
         protocol,

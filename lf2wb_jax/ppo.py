@@ -665,18 +665,18 @@ def minibatch_loss(
         est_out, map_target, priv["base_vel"], cfg.map_coef, cfg.vel_coef
     )
     map_mse, vel_mse = est_terms["map_mse"], est_terms["vel_mse"]
-    bound = bounds_loss(mean, action_bound(cfg))
+    bound = action_bound(cfg)
+    bounds = bounds_loss(mean, bound)
     total = (
         terms.policy
         + cfg.value_coef * terms.value
         - cfg.entropy_coef * terms.entropy
         + cfg.est_coef * est_loss
-        + cfg.bounds_loss_coef * bound
+        + cfg.bounds_loss_coef * bounds
     )
     kl = jnp.mean(gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std))
-    bound_ = action_bound(cfg)
     kl_bounded = jnp.mean(
-        bounded_gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std, bound_)
+        bounded_gaussian_kl(batch.action_mean, batch.action_log_std, mean, log_std, bound)
     )
     aux = {
         "loss/total": total,
@@ -686,7 +686,7 @@ def minibatch_loss(
         "loss/estimator": est_loss,
         "loss/map_mse": map_mse,
         "loss/vel_mse": vel_mse,
-        "loss/bounds": bound,
+        "loss/bounds": bounds,
         "ppo/kl": kl,
         "ppo/kl_bounded": kl_bounded,
         "ppo/clip_fraction": terms.clip_fraction,
@@ -699,7 +699,7 @@ def minibatch_loss(
         if rollout:
             replayed = (est_out.map, est_out.base_vel)
             aux["ppo/kl_replay"], aux["ppo/kl_replay_bounded"] = frozen_actor_kls(
-                params, nets, nobs, batch, replayed, bound_
+                params, nets, nobs, batch, replayed, bound
             )
         else:
             aux["ppo/kl_replay"], aux["ppo/kl_replay_bounded"] = kl, kl_bounded

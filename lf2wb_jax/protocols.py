@@ -250,14 +250,18 @@ def parse_deltas(deltas: str | Sequence[float] | None) -> tuple[float, ...]:
 # ----------------------------------------------------------------------------- success
 
 
-def backward_travel(x: np.ndarray, forward_steps: int) -> np.ndarray:
-    """Distance travelled backward, metres [...]: x at the end of the forward phase minus final x.
+def backward_travel(x: np.ndarray, forward_steps: int, end: np.ndarray | None = None) -> np.ndarray:
+    """Distance travelled backward, metres [...]: x at the end of the forward phase minus x at
+    step `end` (int [...], e.g. a trial's terminating step; default the last step).
 
     `x` [..., T] is the base position along the lane's forward axis *after* each step, so
     `x[..., forward_steps - 1]` is where the backward phase begins.
     """
     x = np.asarray(x, np.float64)
-    return x[..., forward_steps - 1] - x[..., -1]
+    if end is None:
+        return x[..., forward_steps - 1] - x[..., -1]
+    final = np.take_along_axis(x, np.asarray(end)[..., None], axis=-1)[..., 0]
+    return x[..., forward_steps - 1] - final
 
 
 def success(
