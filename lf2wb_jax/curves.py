@@ -6,6 +6,8 @@ trainer), and plots reward per step, finished-episode length, mean terrain level
 estimator's map error and the backward progress against env steps, plus the reward against
 training minutes (the sum of iteration times: compiles and machine starts excluded), all
 summed over the stages. Several run directories are overlaid (a schedule comparison).
+`--learner PNG` adds the learner's health (learning rate, the KLs that drive it, the estimator's
+drift between rollouts, saturated actor means); `--no-history` plots each run's own rows only.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import argparse
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -23,6 +26,16 @@ PANELS: tuple[tuple[str, str], ...] = (
     ("curriculum/level_mean", "mean terrain level"),
     ("loss/map_mse", "estimator map MSE (m^2 per cell)"),
     ("env/backward_progress", "backward progress (m, mean over envs and steps)"),
+)
+# The learner's health, per update: (metric, title, log scale). Rows from before a metric existed
+# plot as gaps.
+LEARNER_PANELS: tuple[tuple[str, str, bool], ...] = (
+    ("ppo/learning_rate", "learning rate (adaptive)", True),
+    ("ppo/kl_actor", "actor KL per update", True),
+    ("ppo/kl_bounded", "actor KL, means clipped to the bound", True),
+    ("ppo/kl_replay_bounded", "estimator drift between rollouts (bounded KL)", True),
+    ("ppo/action_mean_absmax", "largest |actor mean| (action units)", True),
+    ("ppo/mean_beyond_bound", "share of samples with a mean past the bound", False),
 )
 STAGE_KEY = "history/stage"  # index of the run (0 = the first warm-start source) a row is from
 
@@ -59,10 +72,8 @@ def signal(rows: Sequence[dict], key: str) -> np.ndarray:
     return values
 
 
-def plot_curves(
-    rows: Sequence[dict] | Mapping[str, Sequence[dict]], out: str | Path, title: str = ""
-) -> Path:
-    """Write the learning-curve PNG of metrics `rows` (or {label: rows}, overlaid) to `out`."""
+def _panels(rows: Sequence[dict] | Mapping[str, Sequence[dict]]) -> tuple[dict, Any, Any]:
+    """({label: rows}, figure, 2 x 3 axes) for one run's rows or several runs', overlaid."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -73,6 +84,25 @@ def plot_curves(
     if empty:
         raise ValueError(f"no metrics rows to plot for {empty[0]} (is metrics.jsonl empty?)")
     fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), constrained_layout=True)
+    return runs, fig, axes
+
+
+def _finish(fig: Any, axes: Any, runs: dict, title: str, out: str | Path) -> Path:
+    """Grid, legend (several runs), title; then save the figure to `out`."""
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+    if len(runs) > 1:
+        axes.flat[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    return _save(fig, out)
+
+
+def plot_curves(
+    rows: Sequence[dict] | Mapping[str, Sequence[dict]], out: str | Path, title: str = ""
+) -> Path:
+    """Write the learning-curve PNG of metrics `rows` (or {label: rows}, overlaid) to `out`."""
+    runs, fig, axes = _panels(rows)
     for i, (label, run) in enumerate(runs.items()):
         color = f"C{i}"
         steps = cumulative_env_steps(run) / 1e6
@@ -86,13 +116,24 @@ def plot_curves(
         axes.flat[-1].plot(training_minutes(run), reward, color=color, label=label or None)
     axes.flat[-1].set_title("reward per step", fontsize=10)
     axes.flat[-1].set_xlabel("training minutes (iterations only)")
-    for ax in axes.flat:
-        ax.grid(alpha=0.3)
-    if len(runs) > 1:
-        axes.flat[0].legend(fontsize=8)
-    if title:
-        fig.suptitle(title, fontsize=11)
-    return _save(fig, out)
+    return _finish(fig, axes, runs, title, out)
+
+
+def plot_learner(
+    rows: Sequence[dict] | Mapping[str, Sequence[dict]], out: str | Path, title: str = ""
+) -> Path:
+    """Write the learner-health PNG (`LEARNER_PANELS` against env steps) of `rows` to `out`."""
+    runs, fig, axes = _panels(rows)
+    for i, (label, run) in enumerate(runs.items()):
+        steps = cumulative_env_steps(run) / 1e6
+        for ax, (key, name, log) in zip(axes.flat, LEARNER_PANELS, strict=True):
+            values = signal(run, key)
+            ax.plot(steps, values, lw=1.2, marker=".", ms=3, color=f"C{i}", label=label or None)
+            if log and (values > 0).any():
+                ax.set_yscale("log")
+            ax.set_title(name, fontsize=10)
+            ax.set_xlabel("env steps (millions)")
+    return _finish(fig, axes, runs, title, out)
 
 
 def _save(fig, out: str | Path) -> Path:  # noqa: ANN001 (a matplotlib Figure)
@@ -146,7 +187,7 @@ def plot_reward_terms(rows: Sequence[dict], out: str | Path, title: str = "") ->
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Command line: plot the runs' metrics (with their earlier stages) to --out."""
-    from lf2wb_jax.train import read_history
+    from lf2wb_jax.train import read_history, read_metrics
 
     parser = argparse.ArgumentParser(prog="python -m lf2wb_jax.curves", description=__doc__)
     parser.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR")
@@ -155,6 +196,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--terms", type=Path, default=None, help="also plot the reward terms, into this PNG path"
     )
+    parser.add_argument(
+        "--learner", type=Path, default=None, help="also plot the learner's health, to this PNG"
+    )
+    parser.add_argument(
+        "--no-history",
+        action="store_true",
+        help="each run's own metrics.jsonl only, not the runs it was warm-started from",
+    )
     args = parser.parse_args(argv)
     for run_dir in args.run_dirs:
         if not (run_dir / "metrics.jsonl").is_file():
@@ -162,13 +211,16 @@ def main(argv: Sequence[str] | None = None) -> None:
             raise SystemExit(2)
     if len(args.run_dirs) > 1 and (args.out is None or args.terms is not None):
         parser.error("several RUN_DIRs: pass --out for the overlay (and no --terms)")
-    runs = {str(d): read_history(d) for d in args.run_dirs}
+    read = read_metrics if args.no_history else read_history
+    runs = {str(d): read(d) for d in args.run_dirs}
     first = args.run_dirs[0]
     rows = runs if len(runs) > 1 else runs[str(first)]
     out = plot_curves(rows, args.out or first / "curves.png", args.title or " vs ".join(runs))
     print(f"wrote {out}")
     if args.terms is not None:
         print(f"wrote {plot_reward_terms(runs[str(first)], args.terms)}")
+    if args.learner is not None:
+        print(f"wrote {plot_learner(rows, args.learner, args.title or ' vs '.join(runs))}")
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ as in the paper, several seeds per delta). Trials use fixed seeds that do not de
 so several runs meet the same lanes, speeds and randomised physics.
 
 A trial succeeds when it runs the whole protocol without termination and its backward travel
-reaches 90% of the commanded backward distance (`protocols.success`). Reported per cell: success
+over the ground of its forward walk reaches 90% of the commanded backward distance
+(`protocols.success`; backing onto the unseen ground behind the start does not count). Reported per cell: success
 rate with its 95% interval, backward-phase body/leg collisions with the terrain, termination
 causes, the estimator's backward-phase map RMSE (pooled over steps before any fall), and where
 failures happen: falls going forward and walking back, and the backward travel over the
@@ -22,9 +23,10 @@ initial state at the first backward step (any backbone) and reports that beside 
 `--tracking` also runs each protocol on flat lanes and reports mean |v_x - v_cmd| per phase.
 
 Per run, in RUN_DIR/eval/ (one run: --out-dir if given): evaluation.md, evaluation.csv,
-evaluation_traces.npz and evaluation_rmse.png (and evaluation_tracking.csv with --tracking; an
+evaluation_trials.csv (one row per trial: outcome, end step, positions), evaluation_traces.npz
+and evaluation_rmse.png (and evaluation_tracking.csv with --tracking; an
 older one is removed without it). With several runs, also
-comparison.md/.csv/_traces.npz/_rmse.png in --out-dir (default: beside the first run). The
+comparison.md/.csv/_trials.csv/_traces.npz/_rmse.png in --out-dir (default: beside the first run). The
 command says where it writes before it starts, shows a progress bar over the rollout batches,
 announces each compile, and lists the files it wrote at the end.
 """
@@ -210,6 +212,15 @@ class Cell:
     # backward distance; NaN for a trial that fell before the switch, where no backward distance
     # was commanded, or where the fall left a non-finite position (a physics blow-up)
     backward_fraction: np.ndarray
+    # bool [N]: walked back more than protocols.SEEN_MARGIN_M behind where its forward walk
+    # began, onto ground the camera never saw (success does not count that travel)
+    past_start: np.ndarray
+    # float [N, 4] base x along the lane (m): after the first step, rearmost in the forward
+    # phase, at the switch, where the trial ended; int [N] that end step; float [N] the commanded
+    # backward distance (m). Written per trial (stem_trials.csv), so a later rule can re-score.
+    x_marks: np.ndarray
+    end_step: np.ndarray
+    commanded_backward: np.ndarray
     zeroed: Cell | None = None  # the same trials with the memory zeroed at the switch, if run
 
     @property
@@ -235,6 +246,10 @@ class Cell:
         """Percent of trials that fell (or made a forbidden contact) going forward, walking back."""
         return 100.0 * float(self.fell_forward.mean()), 100.0 * float(self.fell_backward.mean())
 
+    def past_start_rate(self) -> float:
+        """Percent of all trials that backed onto the unseen ground behind their start."""
+        return 100.0 * float(self.past_start.mean())
+
     def mean_backward_fraction(self) -> float:
         """Mean backward travel / commanded distance over the trials that reached the switch."""
         reached = self.backward_fraction[~self.fell_forward]
@@ -252,9 +267,11 @@ def cell_from_records(
     coll = rec["collision"] & backward[None, :]
     rmse = np.where(rec["alive"], rec["rmse"], np.nan)
     fell_forward = terminated[:, :n_f].any(axis=1)
+    x = np.asarray(rec["x"], np.float64)
     # Where the trial ended: its terminating step (x after that step), else the last step.
     last = np.where(terminated.any(axis=1), terminated.argmax(axis=1), terminated.shape[1] - 1)
     travelled = P.backward_travel(rec["x"], n_f, end=last)
+    seen = P.seen_backward_travel(rec["x"], n_f, end=last)
     commanded = P.commanded_backward_distance(rec["cmd_vx"], n_f, dt)
     return Cell(
         protocol,
@@ -268,6 +285,18 @@ def cell_from_records(
         fell_forward,
         terminated[:, n_f:].any(axis=1),
         np.where(fell_forward | (commanded <= 0), np.nan, travelled / np.maximum(commanded, 1e-9)),
+        ~fell_forward & (seen < travelled),
+        np.stack(
+            [
+                x[:, 0],
+                x[:, :n_f].min(axis=1),
+                x[:, n_f - 1],
+                np.take_along_axis(x, last[:, None], axis=1)[:, 0],
+            ],
+            axis=1,
+        ),
+        last,
+        commanded,
     )
 
 
@@ -468,7 +497,7 @@ def evaluate_policy(
                 f"  {protocol.label} delta={delta:g}: success {rate:.1f}% [{lo:.1f}, {hi:.1f}], "
                 f"backward collisions {cell.collision_rate():.1f}%, backward RMSE "
                 f"{cell.backward_rmse():.3f} m, fell going forward {fell_fwd:.1f}% / walking "
-                f"back {fell_bwd:.1f}%"
+                f"back {fell_bwd:.1f}%, backed past the start {cell.past_start_rate():.1f}%"
             )
             if cfg.zero_memory_at_switch:
                 rec = runner.trials(
@@ -527,7 +556,10 @@ def _fmt_rate(cell: Cell) -> str:
 
 def _fmt_where(cell: Cell) -> str:
     fwd, bwd = cell.fall_rates()
-    return f"{fwd:.1f} / {bwd:.1f} / {cell.mean_backward_fraction():.2f}"
+    return (
+        f"{fwd:.1f} / {bwd:.1f} / {cell.mean_backward_fraction():.2f} / "
+        f"{cell.past_start_rate():.1f}"
+    )
 
 
 def _fmt_mean_sd(stats: tuple[float, float, int]) -> str:
@@ -575,6 +607,7 @@ def write_tables(
     paths = {
         "markdown": out_dir / f"{stem}.md",
         "csv": out_dir / f"{stem}.csv",
+        "trials_csv": out_dir / f"{stem}_trials.csv",
         "traces": out_dir / f"{stem}_traces.npz",
         "figure": out_dir / f"{stem}_rmse.png",
     }
@@ -583,7 +616,8 @@ def write_tables(
     md = [
         f"# Policy evaluation: {title}\n",
         f"{note}Device: {device}. Protocols: {labels}. {rows[0][1][0].n} trials per cell, seed {cfg.seed}; "
-        "success = no termination and backward travel >= 90% of the commanded distance. "
+        "success = no termination and backward travel over the ground of the forward walk >= 90% "
+        "of the commanded distance. "
         "Cells: success % [95% Wilson interval].\n",
         paper_table(rows, _fmt_rate),
         "\nBackward-phase body/leg collisions with the terrain (% of trials):\n",
@@ -591,9 +625,10 @@ def write_tables(
         "\nEstimator backward-phase map RMSE (m, before any fall):\n",
         paper_table(rows, lambda c: f"{c.backward_rmse():.3f}"),
         "\nWhere trials end: % of all trials ended by a fall or a forbidden contact going "
-        "forward / walking back, and the backward travel up to the end of the trial (or its "
+        "forward / walking back, the backward travel up to the end of the trial (or its "
         "fall) over the commanded backward distance, mean over the trials that reached the "
-        "switch, successes included (success needs >= 0.9 and no fall):\n",
+        "switch, successes included, and the % of all trials that backed onto the unseen ground "
+        "behind their start (travel that success does not count):\n",
         paper_table(rows, _fmt_where),
     ]
     zeroed = all(c.zeroed is not None for _, cells in rows for c in cells)
@@ -623,7 +658,8 @@ def write_tables(
                     "success_pct", "ci_low_pct", "ci_high_pct", "backward_collision_pct",
                     "mean_backward_collision_steps", "backward_rmse_m",
                     *[f"terminated_{c}" for c in CAUSES[1:]], "fell_forward_pct",
-                    "fell_backward_pct", "mean_backward_fraction", "zeroed_successes",
+                    "fell_backward_pct", "mean_backward_fraction", "past_start_pct",
+                    "zeroed_successes",
                     "zeroed_success_pct", "zeroed_ci_low_pct", "zeroed_ci_high_pct",
                     "zeroed_backward_rmse_m", "device"])  # fmt: skip
         for label, cells in rows:
@@ -640,7 +676,8 @@ def write_tables(
                             f"{hi:.2f}", f"{c.collision_rate():.2f}",
                             f"{c.collision_steps.mean():.2f}", f"{c.backward_rmse():.5f}",
                             *causes, *[f"{v:.2f}" for v in c.fall_rates()],
-                            f"{c.mean_backward_fraction():.4f}", *z, device])  # fmt: skip
+                            f"{c.mean_backward_fraction():.4f}", f"{c.past_start_rate():.2f}",
+                            *z, device])  # fmt: skip
     # An earlier evaluation's tracking table would otherwise sit beside tables it does not match.
     (out_dir / f"{stem}_tracking.csv").unlink(missing_ok=True)
     if tracking:
@@ -658,6 +695,7 @@ def write_tables(
                                 t.protocol.backward_s, t.n, int(t.terminated.sum()), t.settle_s,
                                 f"{fm:.5f}", f"{fs:.5f}", fn, f"{bm:.5f}", f"{bs:.5f}", bn,
                                 device])  # fmt: skip
+    write_trials(paths["trials_csv"], rows)
     traces = {
         f"{label}/{c.protocol.name}/{c.delta:g}": P.mean_trace(c.rmse[:, c.forward_steps :])
         for label, cells in rows
@@ -678,6 +716,28 @@ def write_tables(
         title="Estimator map RMSE along the backward path",
     )
     return paths
+
+
+def write_trials(path: Path, rows: Sequence[tuple[str, list[Cell]]]) -> None:
+    """One CSV row per trial (and arm: "memory", or "zeroed" with --zero-memory-at-switch): its
+    outcome, termination, end step and positions (m), enough to re-score it by another rule."""
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run", "protocol", "delta", "arm", "trial", "success", "cause", "end_step",
+                    "x_first", "x_rear_forward", "x_switch", "x_end",
+                    "commanded_backward_m", "backward_collision_steps"])  # fmt: skip
+        for label, cells in rows:
+            for c in cells:
+                for arm, cell in (("memory", c), ("zeroed", c.zeroed)):
+                    if cell is None:
+                        continue
+                    for i in range(cell.n):
+                        w.writerow([label, c.protocol.name, c.delta, arm, i,
+                                    int(cell.success[i]), CAUSES[int(cell.causes[i])],
+                                    int(cell.end_step[i]),
+                                    *[f"{v:.4f}" for v in cell.x_marks[i]],
+                                    f"{cell.commanded_backward[i]:.4f}",
+                                    int(cell.collision_steps[i])])  # fmt: skip
 
 
 PROG = "evaluate"

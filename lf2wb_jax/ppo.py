@@ -77,8 +77,10 @@ class PPOConfig:
     # coef x mean over samples of sum over joints of relu(|mu| - bound)^2. The env clips actions
     # at env.control.action_clip, so a mean past it changes nothing the robot does; without a
     # pull back it drifts (session 23: means of 50-85 before falls) and those few samples carry
-    # the mean KL that holds the adaptive rate at its floor. 0: off (the lineage so far).
-    bounds_loss_coef: float = 0.0
+    # the mean KL that holds the adaptive rate at its floor. 1e-3, gentle: on the H100 from
+    # the iteration-241 warm start it brought the largest mean from ~400 to ~45 in 15 updates
+    # (session 24, docs/training.md). 0: off (the lineage's first 258 iterations).
+    bounds_loss_coef: float = 1e-3
     # The bound (action units): None takes env.control.action_clip in the trainer
     # (`train.ppo_config`); a PPOConfig used on its own reads None as no bound.
     action_bound: float | None = None
@@ -96,8 +98,10 @@ class PPOConfig:
     # the robot, and at iteration 241 0.4% of the rollout's samples had such means (session 23).
     # It under-counts moves of a mean within a few std past the bound (the env clips the sampled
     # action, so there the share of samples at the clip still changes). Needs actor_input
-    # "rollout" (there the actor's KL is the ratio's own).
-    schedule_kl: Literal["policy", "actor", "actor_bounded"] = "actor"
+    # "rollout" (there the actor's KL is the ratio's own). The default since session 24: on the
+    # H100, from the same warm start, "actor" kept the rate at its 1e-5 floor for 15 of 15
+    # updates and "actor_bounded" (with the bounds loss) took it to 1.7e-4-5.8e-4 by update 3.
+    schedule_kl: Literal["policy", "actor", "actor_bounded"] = "actor_bounded"
     # What the actor reads during the update: "rollout", the estimator outputs the rollout
     # computed (stored in the window), with the replayed estimator's gradient passed straight
     # through (forward: the rollout's value; backward: d/d(replay)); or "replay", the outputs of
@@ -113,7 +117,11 @@ class PPOConfig:
     max_grad_norm: float = 1.0  # clipped per part (estimator, actor-critic), not jointly
     # The estimator's own fixed learning rate (None: it follows the policy's adaptive one). The
     # adaptive-KL rate reacts to the policy's KL and may climb to lr_max, far above what a
-    # supervised sequence model tolerates.
+    # supervised sequence model tolerates. 1e-3 for a fresh run, whose estimator starts from
+    # nothing (at 1e-4 the tiny preset's estimator loss does not fall by 30% in 8 updates).
+    # A warm start that already maps well takes 1e-4: between rollouts the estimator's steps
+    # then move the policy (`ppo/kl_replay_bounded`) about 10x less (0.02 against 0.17-0.24 on
+    # the H100 from iteration 241; session 24), the lineage's setting since then.
     estimator_learning_rate: float | None = 1e-3
     est_coef: float = 1.0  # alpha
     # L_est = lambda_m |m_hat - m|^2 + lambda_v |v_hat - v|^2, squared norms (the paper's), i.e.
@@ -184,8 +192,8 @@ class PPOConfig:
             )
         if self.schedule_kl == "actor_bounded" and self.actor_input != "rollout":
             raise ValueError(
-                "ppo.schedule_kl='actor_bounded' needs ppo.actor_input='rollout', got "
-                f"{self.actor_input!r}"
+                "ppo.schedule_kl='actor_bounded' (the default) needs ppo.actor_input='rollout', "
+                f"got {self.actor_input!r}: with 'replay' pass ppo.schedule_kl='actor' or 'policy'"
             )
         if self.lr_min > self.lr_max:
             raise ValueError(f"ppo.lr_min ({self.lr_min}) must be <= ppo.lr_max ({self.lr_max})")

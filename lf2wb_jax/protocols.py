@@ -250,6 +250,11 @@ def parse_deltas(deltas: str | Sequence[float] | None) -> tuple[float, ...]:
 # ----------------------------------------------------------------------------- success
 
 
+# Ground behind the first recorded base position that still counts as walked on: the robot
+# stood on it at the start (the hind hips are 0.17 m behind the base, the feet a little further).
+SEEN_MARGIN_M = 0.25
+
+
 def backward_travel(x: np.ndarray, forward_steps: int, end: np.ndarray | None = None) -> np.ndarray:
     """Distance travelled backward, metres [...]: x at the end of the forward phase minus x at
     step `end` (int [...], e.g. a trial's terminating step; default the last step).
@@ -264,6 +269,19 @@ def backward_travel(x: np.ndarray, forward_steps: int, end: np.ndarray | None = 
     return x[..., forward_steps - 1] - final
 
 
+def seen_backward_travel(
+    x: np.ndarray, forward_steps: int, end: np.ndarray | None = None
+) -> np.ndarray:
+    """Backward travel over ground the robot walked on going forward, metres [...]: as
+    `backward_travel`, but a walk back more than `SEEN_MARGIN_M` past the rearmost x of the
+    forward phase (where the trial started) is not counted, since the forward camera never saw
+    that ground and the memory holds nothing of it. Same arguments as `backward_travel`."""
+    x = np.asarray(x, np.float64)
+    rear = x[..., :forward_steps].min(axis=-1) - SEEN_MARGIN_M
+    travelled = backward_travel(x, forward_steps, end)
+    return np.minimum(travelled, x[..., forward_steps - 1] - rear)
+
+
 def success(
     terminated: np.ndarray,
     x: np.ndarray,
@@ -273,7 +291,9 @@ def success(
     fraction: float = SUCCESS_FRACTION,
 ) -> np.ndarray:
     """The paper's success, bool [...]: no termination in the whole protocol, and backward travel
-    of at least `fraction` of the commanded backward distance.
+    over the ground walked going forward (`seen_backward_travel`) of at least `fraction` of the
+    commanded backward distance. A robot that stops before the first obstacle and backs onto
+    the unseen ground behind its start has not walked back over terrain it saw: it fails.
 
     terminated [..., T] bool (a fall or a forbidden contact at step t; time-outs are not
     terminations), x [..., T] base position along the lane after each step (m), commanded_vx
@@ -286,7 +306,7 @@ def success(
             f"(forward_steps={forward_steps})"
         )
     commanded_distance = commanded_backward_distance(commanded_vx, forward_steps, dt)
-    travelled = backward_travel(x, forward_steps)
+    travelled = seen_backward_travel(x, forward_steps)
     return (~terminated.any(axis=-1)) & (travelled >= fraction * commanded_distance)
 
 

@@ -6,6 +6,7 @@
     ... --host 0.0.0.0           serve to the network, not only this machine (the default)
     ... --record rollout.npz     save the rollout (replay later without an accelerator)
     ... --export rollout.html    standalone HTML (or rollout.viser) of the whole timeline
+    ... --screenshot DIR --frames 200 700 --no-serve   PNGs of the 3D view (headless Chromium)
 
 The scene is built once from a `Recording` (handles created once); a frame is shown by updating
 poses, point clouds and images inside `server.atomic()`, so a browser never draws half a frame.
@@ -479,6 +480,77 @@ def export(rec: Recording, path: str | Path, stride: int = 1) -> Path:
     return path
 
 
+# Headless Chromium with software WebGL (no GPU needed), as the viewer's browser test runs it.
+CHROMIUM_ARGS = (
+    "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader", "--disable-background-networking",
+    "--disable-component-update", "--no-first-run",
+)  # fmt: skip
+
+
+def find_chromium() -> str:
+    """The path of a Chromium executable (Debian's `chromium`), or a RuntimeError naming the fix."""
+    import shutil
+
+    path = shutil.which("chromium") or shutil.which("chromium-browser")
+    if path is None:
+        raise RuntimeError(
+            "screenshots need Chromium: apt-get install chromium (and playwright, in the test "
+            'extra: pip install -e ".[test]")'
+        )
+    return path
+
+
+def screenshots(
+    rec: Recording,
+    frames: tuple[int, ...],
+    out_dir: str | Path,
+    size: tuple[int, int] = (1280, 720),
+    timeout_s: float = 120.0,
+) -> list[Path]:
+    """PNGs of the 3D view at `frames` (out_dir/frame_NNNN.png, `size` = (width, height) pixels),
+    drawn by headless Chromium from a private server, the camera following the robot."""
+    bad = [t for t in frames if not 0 <= t < rec.num_frames]
+    if not frames or bad:
+        raise ValueError(f"frames must be in [0, {rec.num_frames}) and not empty, got {frames}")
+    chromium = find_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with contextlib.redirect_stdout(io.StringIO()):  # no address banner for a private server
+        server, scene = serve(rec, "127.0.0.1", free_port(), lighting="simple")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=chromium, args=list(CHROMIUM_ARGS))
+            try:
+                page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+                page.set_default_timeout(timeout_s * 1000)
+                page.goto(f"http://127.0.0.1:{server.get_port()}")
+                canvas = page.locator("canvas").first
+                canvas.wait_for()
+                page.get_by_text("Frame", exact=True).wait_for()
+                deadline = time.monotonic() + timeout_s
+                while not server.get_clients() and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                # The 3D view only: left of the GUI panel, below the "software WebGL" toast.
+                panel_x = int(page.get_by_text("Timeline", exact=True).bounding_box()["x"]) - 20
+                clip = {"x": 0, "y": 160, "width": panel_x, "height": size[1] - 160}
+                for t in frames:
+                    scene.show(t)
+                    time.sleep(2.0)  # the frame's messages reach the browser and are drawn
+                    path = out_dir / f"frame_{t:04d}.png"
+                    page.screenshot(path=str(path), clip=clip)
+                    paths.append(path)
+            finally:
+                browser.close()
+    finally:
+        with contextlib.redirect_stdout(io.StringIO()):
+            server.stop()
+    return paths
+
+
 # ---------------------------------------------------------------------------------------------
 # Command line.
 
@@ -509,8 +581,12 @@ class ViewerArgs:
     """TCP port to serve on (viser's default 8080)."""
     lighting: str = "environment"
     """'environment' (viser's HDR map) or 'simple' (two lights: fast in a browser without GPU)."""
+    screenshot: Path | None = None
+    """Write PNGs of the 3D view at --frames into this directory (headless Chromium)."""
+    frames: tuple[int, ...] = (0,)
+    """Frames (control steps) that --screenshot draws."""
     no_serve: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
-    """Write --record/--export and exit without serving."""
+    """Write --record/--export/--screenshot and exit without serving."""
 
     def __post_init__(self) -> None:
         if self.replay is not None and self.run_dir is not None:
@@ -525,8 +601,17 @@ class ViewerArgs:
             raise ValueError(f"lighting must be one of {LIGHTING}, got {self.lighting!r}")
         if self.export is not None and self.export.suffix not in (".viser", ".html"):
             raise ValueError(f"export must end in .viser or .html, got {self.export}")
-        if self.no_serve and self.record is None and self.export is None:
-            raise ValueError("no_serve=True needs --record or --export, or there is nothing to do")
+        if self.no_serve and self.record is None and self.export is None and not self.screenshot:
+            raise ValueError(
+                "no_serve=True needs --record, --export or --screenshot, or there is nothing to do"
+            )
+        if any(t < 0 for t in self.frames) or not self.frames:
+            raise ValueError(f"frames must be control steps >= 0, got {self.frames}")
+        if self.screenshot is not None:  # before a minute of compiling the rollout
+            try:
+                find_chromium()
+            except RuntimeError as err:
+                raise ValueError(f"screenshot={self.screenshot}: {err}") from None
         if self.replay is None:  # checked here, not after a minute of compiling the rollout
             from envs.terrain import TERRAIN_TYPES  # needs JAX, which a replay does not
             from lf2wb_jax.protocols import get_protocols
@@ -586,6 +671,11 @@ def main(args: ViewerArgs) -> None:
         print(f"recording saved to {rec.save(args.record)}")
     if args.export is not None:
         print(f"exported to {export(rec, args.export)}")
+    if args.screenshot is not None:
+        if max(args.frames) >= rec.num_frames:
+            cli.fail("viewer", f"--frames {args.frames}: the rollout has {rec.num_frames} frames")
+        for path in screenshots(rec, args.frames, args.screenshot):
+            print(f"screenshot: {path}")
     if args.no_serve:
         return
     server, scene = serve(rec, args.host, args.port, args.lighting)

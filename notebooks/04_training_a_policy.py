@@ -124,7 +124,8 @@ nb.show(fig, OUT / "learning_curves.png")
 #
 # `evaluate_run` loads the latest complete checkpoint, builds the env from the run's own config
 # with the protocol's command schedule and lanes at exactly each difficulty, and runs fixed-seed
-# trials. Success = no termination and at least 90% of the commanded backward distance. `full`
+# trials. Success = no termination and at least 90% of the commanded backward distance walked
+# back over the forward walk's ground. `full`
 # runs P1 and P3 at two difficulties with 64 trials per cell; `tiny` one short protocol with two.
 
 # %%

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,3 +87,37 @@ def test_schedule_comparison_means_the_rows_before_each_point(tmp_path):
     # At b's 400 env steps, over the steps each run collects in 0.2 min (200): rows 2, 3 of a.
     assert "| `a` | at 0.0 M env steps | +0.2500 |" in out
     assert "| `a` | at 0.40 training min | +0.2500 |" in out
+
+
+def test_learner_panels_and_no_history(tmp_path, monkeypatch):
+    """`--learner` plots the learner's health of every run; `--no-history` leaves out the rows
+    of the runs a run was warm-started from (history.jsonl), which are plotted by default."""
+    run = tmp_path / "r"
+    run.mkdir()
+    learner = {"ppo/learning_rate": 1e-4, "ppo/kl_actor": 0.02, "ppo/action_mean_absmax": 40.0}
+    (run / "metrics.jsonl").write_text(
+        "".join(json.dumps({**r, **learner}) + "\n" for r in _rows(3))
+    )
+    (run / "history.jsonl").write_text("".join(json.dumps(r) + "\n" for r in _rows(2, 0)))
+    seen = {}
+
+    def spy(rows, out, title=""):  # noqa: ANN001, ANN202
+        seen[Path(out).name] = list(rows)
+        return Path(out)
+
+    monkeypatch.setattr(curves, "plot_curves", spy)
+    monkeypatch.setattr(curves, "plot_learner", spy)
+    curves.main([str(run), "--out", str(tmp_path / "c.png"), "--learner", str(tmp_path / "l.png")])
+    assert len(seen["c.png"]) == len(seen["l.png"]) == 5  # 2 of the source's + 3 of its own
+    curves.main([str(run), "--no-history", "--out", str(tmp_path / "c.png")])
+    assert [r["env_steps"] for r in seen["c.png"]] == [100, 200, 300]
+    monkeypatch.undo()
+    # A row before a metric existed is a gap (NaN), not a crash or a zero on the log scale.
+    rows = _rows(2, 0) + [{**r, **learner, curves.STAGE_KEY: 1} for r in _rows(3)]
+    np.testing.assert_array_equal(
+        curves.signal(rows, "ppo/learning_rate"), [np.nan, np.nan, 1e-4, 1e-4, 1e-4]
+    )
+    out = curves.plot_learner({"a": rows, "b": _rows(3)}, tmp_path / "l.png", title="t")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="no metrics rows"):
+        curves.plot_learner([], tmp_path / "e.png")

@@ -183,10 +183,20 @@ def test_main_writes_the_promised_files_side_by_side(tiny_run_dir, tmp_path, mon
         for name in (
             "evaluation.md",
             "evaluation.csv",
+            "evaluation_trials.csv",
             "evaluation_traces.npz",
             "evaluation_rmse.png",
         ):
             assert (run / "eval" / name).stat().st_size > 0
+    # Per trial: the positions re-score it; by the seen-ground rule they give its success again.
+    trials = list(csv.DictReader(paths["trials_csv"].open()))
+    assert len(trials) == 2 * 2 * 3 and {t["arm"] for t in trials} == {"memory"}
+    for t in trials:
+        x = {k: float(t[k]) for k in ("x_first", "x_rear_forward", "x_switch", "x_end")}
+        seen = min(x["x_switch"] - x["x_end"], x["x_switch"] - x["x_rear_forward"] + 0.25)
+        ok = t["cause"] == "none" and seen >= 0.9 * float(t["commanded_backward_m"]) - 1e-4
+        assert int(t["success"]) == ok, t
+    assert [t["cause"] for t in trials[:3]] == ["none", "none", "fall"]  # lane 2 falls at level 0
     assert paths["markdown"] == out / "comparison.md"
     rows = list(csv.DictReader(paths["csv"].open()))
     assert len(rows) == 4  # 2 runs x 1 protocol x 2 deltas
@@ -202,7 +212,8 @@ def test_main_writes_the_promised_files_side_by_side(tiny_run_dir, tmp_path, mon
     assert [r["mean_backward_fraction"] for r in rows] == ["0.5667", "0.8333"] * 2
     md = paths["markdown"].read_text()
     assert "P1 δ=0.2" in md and "33.3 [" in md and "66.7 [" in md and md.count("(second_run)") == 4
-    assert "| deltanet (second_run) | 0.0 / 33.3 / 0.57 | 0.0 / 0.0 / 0.83 |" in md
+    assert "| deltanet (second_run) | 0.0 / 33.3 / 0.57 / 0.0 | 0.0 / 0.0 / 0.83 / 0.0 |" in md
+    assert [r["past_start_pct"] for r in rows] == ["0.00"] * 4  # every walk back ends at the start
     assert (out / "comparison_rmse.png").stat().st_size > 0
 
 
@@ -340,6 +351,16 @@ def test_where_trials_fail_from_records():
     np.testing.assert_allclose(cell.backward_fraction, [1.0, np.nan, 0.6], rtol=1e-9)
     assert cell.fall_rates() == pytest.approx((100 / 3, 100 / 3))
     assert cell.mean_backward_fraction() == pytest.approx(0.8)  # over the two that reached it
+    np.testing.assert_array_equal(cell.past_start, [False, False, False])
+    # Commanded 0.5 m back, trial 0 stops 0.05 m in and backs the whole 0.5 m, onto ground
+    # 0.45 m behind its start: over the forward walk's ground only 0.04 m + the 0.25 m margin.
+    stall = dict(rec, x=rec["x"].copy(), cmd_vx=np.where(cmd > 0, cmd, -5.0))
+    stall["x"][0] = np.cumsum(np.where(np.arange(10) < 5, 0.01, -0.1))
+    cell = E.cell_from_records(protocol, 0.2, sched, stall, 0.02)
+    np.testing.assert_array_equal(cell.success, [False, False, False])
+    np.testing.assert_allclose(cell.backward_fraction[0], 1.0, rtol=1e-9)
+    np.testing.assert_array_equal(cell.past_start, [True, False, False])
+    assert cell.past_start_rate() == pytest.approx(100 / 3)
 
 
 def test_tracking_error_per_phase_from_records():
@@ -393,6 +414,8 @@ def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(
     assert "| deltanet (run) | P1 (F0.2s->B0.2s) | 3 | 0 | 0.100 ± 0.000 | 0.200 ± 0.000 |" in md
     row = next(csv.DictReader(paths["csv"].open()))
     assert row["zeroed_successes"] == "1" and float(row["zeroed_backward_rmse_m"]) > 0
+    arms = [t["arm"] for t in csv.DictReader(paths["trials_csv"].open())]
+    assert arms == ["memory"] * 3 + ["zeroed"] * 3  # each trial of the cell, then its ablation
     track = next(csv.DictReader(paths["tracking_csv"].open()))
     assert float(track["forward_mean_mps"]) == pytest.approx(0.1, abs=1e-5)
     assert float(track["backward_mean_mps"]) == pytest.approx(0.2, abs=1e-5)

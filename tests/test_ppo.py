@@ -434,7 +434,7 @@ def test_actor_kl_leaves_out_the_estimators_steps(two_windows, replay, actor_inp
     import dataclasses
 
     cfg, nets, _, state1, _, _ = two_windows
-    cfg = dataclasses.replace(cfg, actor_input=actor_input)
+    cfg = dataclasses.replace(cfg, actor_input=actor_input, schedule_kl="actor")
     batch, aux, _ = replay
     np.testing.assert_allclose(aux["ppo/kl_actor"], 0.0, atol=1e-6)
     loss = jax.jit(lambda p: ppo.minibatch_loss(p, cfg, nets, state1.normaliser, batch)[1])
@@ -474,7 +474,7 @@ def test_rollout_actor_input_passes_the_policy_gradient_to_the_estimator(two_win
     batch, _, _ = replay
     grads = {}
     for name, kw in {
-        "replay": dict(actor_input="replay"),
+        "replay": dict(actor_input="replay", schedule_kl="actor"),
         "rollout": dict(actor_input="rollout"),
         "rollout_no_pg": dict(actor_input="rollout", policy_grad_into_estimator=False),
         "est_only": dict(actor_input="rollout", policy_grad_into_estimator=False),
@@ -563,6 +563,7 @@ def test_schedule_kl_actor_ignores_the_estimator_drift(two_windows):
         estimator_learning_rate=0.3,
         desired_kl=1e-3,
         actor_input="replay",
+        schedule_kl="policy",  # each mode below
     )
     last_value = jnp.zeros(w2.reward.shape[1])
     state = state1._replace(learning_rate=jnp.asarray(1e-6, jnp.float32))

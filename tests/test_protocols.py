@@ -86,6 +86,18 @@ def test_success_on_crafted_trajectories():
     # Standing still or walking forward in the backward phase is a failure.
     assert not P.success(none, *_walk(sched, back_fraction=0.0), n_f)
     assert not P.success(none, *_walk(sched, back_fraction=-1.0), n_f)
+    # Stopping short going forward and backing onto the ground behind the start (never seen)
+    # fails, however far back it goes: only travel over the forward walk's ground counts.
+    stall = np.cumsum(np.where(sched.phases() == 0, 0.1, -0.5) * 0.02)  # 0.1 m on, 0.5 m back
+    np.testing.assert_allclose(P.backward_travel(stall, n_f), 0.5, rtol=1e-12)
+    seen = 0.1 - 0.002 + P.SEEN_MARGIN_M  # from 0.1 m to the first step's x, and the margin
+    np.testing.assert_allclose(P.seen_backward_travel(stall, n_f), seen, rtol=1e-9)
+    assert not P.success(none, stall, cmd, n_f)
+    # ... while a walk back that ends at the start, or before it, counts in full.
+    for walk in (x, _walk(sched, back_fraction=0.91)[0]):
+        np.testing.assert_allclose(
+            P.seen_backward_travel(walk, n_f), P.backward_travel(walk, n_f), rtol=1e-12
+        )
     # Batched: [N, T] trajectories with a shared [T] command.
     xs = np.stack([_walk(sched, back_fraction=f)[0] for f in (1.0, 0.5, 0.95)])
     terms = np.stack([none, none, none])

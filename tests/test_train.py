@@ -115,7 +115,10 @@ def test_a_checkpoint_older_than_a_config_field_resumes_with_the_fields_value(
     resumed = C.apply_overrides(cfg, {"run.resume": True, "run.iterations": 3})
     train(resumed, trainer=fake_trainer)
     out = capsys.readouterr().out
-    assert "predates 1 config fields; they take this run's values: ppo.schedule_kl='actor'" in out
+    assert (
+        "predates 1 config fields; they take this run's values: ppo.schedule_kl='actor_bounded'"
+        in out
+    )
     assert [r["iteration"] for r in read_metrics(run_dir)] == [1, 2, 3]
     changed = C.apply_overrides(resumed, {"ppo.entropy_coef": 0.02, "run.iterations": 4})
     with pytest.raises(ckpt.ConfigMismatchError, match="ppo.entropy_coef"):

@@ -235,11 +235,7 @@ def test_headless_chromium_loads_the_scene_and_the_slider_changes_it(rec):
 
     # "simple" lighting: software WebGL would spend ~30 s prefiltering the HDR environment map.
     server, scene = viewer.serve(rec, host="127.0.0.1", port=viewer.free_port(), lighting="simple")
-    args = [
-        "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
-        "--enable-unsafe-swiftshader", "--disable-background-networking",
-        "--disable-component-update", "--no-first-run",
-    ]  # fmt: skip
+    args = list(viewer.CHROMIUM_ARGS)
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=args)
@@ -273,6 +269,29 @@ def test_headless_chromium_loads_the_scene_and_the_slider_changes_it(rec):
                 browser.close()
     finally:
         server.stop()
+
+
+def test_screenshot_frames_are_checked_before_a_browser_starts(rec, tmp_path):
+    with pytest.raises(ValueError, match=f"frames must be in \\[0, {rec.num_frames}\\)"):
+        viewer.screenshots(rec, (0, rec.num_frames), tmp_path)
+    with pytest.raises(ValueError, match="not empty"):
+        viewer.screenshots(rec, (), tmp_path)
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(
+    CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
+)
+def test_screenshots_draw_the_scene_at_each_frame(rec, tmp_path):
+    """`--screenshot`: one PNG per frame, each a drawn 3D view, the robot moved between them."""
+    last = rec.num_frames - 1
+    paths = viewer.screenshots(rec, (0, last), tmp_path, size=(960, 540))
+    assert [p.name for p in paths] == ["frame_0000.png", f"frame_{last:04d}.png"]
+    first, second = (_png_to_array(p.read_bytes()) for p in paths)
+    assert first.shape[1] < 960 and first.shape[0] == 540 - 160  # the 3D view, no GUI panel
+    assert first.std() > 5 and len(np.unique(first.reshape(-1, 3), axis=0)) > 20
+    assert (np.abs(second - first).max(-1) > 30).mean() > 0.002
 
 
 def _shot(canvas, crop) -> np.ndarray:
