@@ -216,7 +216,8 @@ class Cell:
     # began, onto ground the camera never saw (success does not count that travel)
     past_start: np.ndarray
     # float [N, 4] base x along the lane (m): after the first step, rearmost in the forward
-    # phase, at the switch, where the trial ended; int [N] that end step; float [N] the commanded
+    # phase up to the trial's end, at the switch (NaN for a trial that fell before it), where
+    # the trial ended; int [N] that end step; float [N] the commanded
     # backward distance (m). Written per trial (stem_trials.csv), so a later rule can re-score.
     x_marks: np.ndarray
     end_step: np.ndarray
@@ -289,8 +290,8 @@ def cell_from_records(
         np.stack(
             [
                 x[:, 0],
-                x[:, :n_f].min(axis=1),
-                x[:, n_f - 1],
+                np.nanmin(np.where(np.arange(x.shape[1]) <= last[:, None], x, np.nan)[:, :n_f], 1),
+                np.where(fell_forward, np.nan, x[:, n_f - 1]),  # a fallen robot has no switch
                 np.take_along_axis(x, last[:, None], axis=1)[:, 0],
             ],
             axis=1,

@@ -489,11 +489,13 @@ CHROMIUM_ARGS = (
 
 
 def find_chromium() -> str:
-    """The path of a Chromium executable (Debian's `chromium`), or a RuntimeError naming the fix."""
+    """The path of a Chromium executable (Debian's `chromium`), or a RuntimeError naming the fix
+    (also when playwright, which drives it, is not installed)."""
+    import importlib.util
     import shutil
 
     path = shutil.which("chromium") or shutil.which("chromium-browser")
-    if path is None:
+    if path is None or importlib.util.find_spec("playwright") is None:
         raise RuntimeError(
             "screenshots need Chromium: apt-get install chromium (and playwright, in the test "
             'extra: pip install -e ".[test]")'
@@ -534,8 +536,14 @@ def screenshots(
                 deadline = time.monotonic() + timeout_s
                 while not server.get_clients() and time.monotonic() < deadline:
                     time.sleep(0.1)
+                panel = page.get_by_text("Timeline", exact=True).bounding_box()
+                if not server.get_clients() or panel is None:
+                    raise RuntimeError(
+                        f"screenshots: the browser did not connect to the viewer within "
+                        f"{timeout_s:g} s (timeout_s)"
+                    )
                 # The 3D view only: left of the GUI panel, below the "software WebGL" toast.
-                panel_x = int(page.get_by_text("Timeline", exact=True).bounding_box()["x"]) - 20
+                panel_x = int(panel["x"]) - 20
                 clip = {"x": 0, "y": 160, "width": panel_x, "height": size[1] - 160}
                 for t in frames:
                     scene.show(t)
@@ -607,6 +615,8 @@ class ViewerArgs:
             )
         if any(t < 0 for t in self.frames) or not self.frames:
             raise ValueError(f"frames must be control steps >= 0, got {self.frames}")
+        if self.screenshot is None and self.frames != (0,):
+            raise ValueError(f"frames={self.frames} without --screenshot: nothing draws them")
         if self.screenshot is not None:  # before a minute of compiling the rollout
             try:
                 find_chromium()

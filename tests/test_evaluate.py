@@ -193,7 +193,8 @@ def test_main_writes_the_promised_files_side_by_side(tiny_run_dir, tmp_path, mon
     assert len(trials) == 2 * 2 * 3 and {t["arm"] for t in trials} == {"memory"}
     for t in trials:
         x = {k: float(t[k]) for k in ("x_first", "x_rear_forward", "x_switch", "x_end")}
-        seen = min(x["x_switch"] - x["x_end"], x["x_switch"] - x["x_rear_forward"] + 0.25)
+        rear = x["x_rear_forward"] - P.SEEN_MARGIN_M
+        seen = min(x["x_switch"] - x["x_end"], x["x_switch"] - rear)
         ok = t["cause"] == "none" and seen >= 0.9 * float(t["commanded_backward_m"]) - 1e-4
         assert int(t["success"]) == ok, t
     assert [t["cause"] for t in trials[:3]] == ["none", "none", "fall"]  # lane 2 falls at level 0
@@ -352,6 +353,11 @@ def test_where_trials_fail_from_records():
     assert cell.fall_rates() == pytest.approx((100 / 3, 100 / 3))
     assert cell.mean_backward_fraction() == pytest.approx(0.8)  # over the two that reached it
     np.testing.assert_array_equal(cell.past_start, [False, False, False])
+    np.testing.assert_array_equal(cell.end_step, [9, 2, 7])
+    nan = np.nan  # trial 1 fell at step 2: no switch, its rearmost x only up to its fall
+    marks = [[0.01, 0.01, 0.05, 0.0], [0.01, 0.01, nan, 0.03], [0.01, 0.01, 0.05, 0.02]]
+    np.testing.assert_allclose(cell.x_marks, marks, atol=1e-12)
+    np.testing.assert_allclose(cell.commanded_backward, 0.05, rtol=1e-9)
     # Commanded 0.5 m back, trial 0 stops 0.05 m in and backs the whole 0.5 m, onto ground
     # 0.45 m behind its start: over the forward walk's ground only 0.04 m + the 0.25 m margin.
     stall = dict(rec, x=rec["x"].copy(), cmd_vx=np.where(cmd > 0, cmd, -5.0))

@@ -209,6 +209,8 @@ def test_viewer_args_are_validated(tmp_path):
         viewer.ViewerArgs(export=tmp_path / "a.gif")
     with pytest.raises(ValueError, match="nothing to do"):
         viewer.ViewerArgs(no_serve=True)
+    with pytest.raises(ValueError, match="without --screenshot"):
+        viewer.ViewerArgs(frames=(3, 5))
 
 
 def test_cli_replays_a_saved_recording_and_exports(rec, tmp_path):
