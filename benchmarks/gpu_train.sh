@@ -22,11 +22,16 @@
 #   e.g. ARMS="feet=--env.control.collision=feet shanks=--env.control.collision=feet_shanks"
 #
 # Locally: cat OUT/NAME.tgz.* | tar xz -C DIR   (then copy DIR into pretrained/deltanet).
+# Every mode also leaves OUT/jax_cache.tgz.NN, the machine's compilation cache: carried back as
+# .jax_cache.tgz it saves the next fresh machine most of its compile (benchmarks/jax_cache.sh).
 set -euo pipefail
 mode=${1:?mode: compare, start, continue or eval}
 shift
-# ensure_wheels: the carried wheels into /tmp/site, once per machine (called after argument checks)
+# ensure_wheels: the carried wheels into /tmp/site, once per machine (called after argument checks,
+# by ensure_machine below)
 source "$(dirname "$0")/wheels.sh"
+# restore_cache / save_cache: JAX's compilation cache carried between calls (.jax_cache.tgz)
+source "$(dirname "$0")/jax_cache.sh"
 ensure_run() {  # ensure_run: runs/deltanet, from pretrained/deltanet unless this machine has one
   if [ ! -d "$RUNS/deltanet/compact" ]; then
     rm -rf "$RUNS/deltanet" && cp -r pretrained/deltanet "$RUNS/deltanet"
@@ -34,11 +39,18 @@ ensure_run() {  # ensure_run: runs/deltanet, from pretrained/deltanet unless thi
 }
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 PRESET=${PRESET:-paper}  # PRESET=tiny checks this script on a CPU
-export LF2WB_JAX_CACHE=/tmp/jax_cache
+export LF2WB_JAX_CACHE=${LF2WB_JAX_CACHE:-/tmp/jax_cache}
 OUT=${OUT:-/tmp/out}
 RUNS=${RUNS:-/tmp/runs}
 mkdir -p "$OUT" "$RUNS"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee "$OUT/device.txt" || true
+ensure_machine() {  # ensure_machine: the wheels, and the carried compilation cache, once
+  ensure_wheels || return 1
+  [ -n "${LF2WB_CACHE_READY:-}" ] && return 0
+  restore_cache
+  trap save_cache EXIT  # also after a failed run: what it compiled is still worth carrying
+  export LF2WB_CACHE_READY=1  # the parallel arms' subshells neither restore nor save
+}
 
 pack() {  # pack NAME: the run's config, metrics (and earlier stages'), newest compact checkpoint,
   # log and curve; without a checkpoint, only the log (and return 1)
@@ -60,7 +72,7 @@ pack() {  # pack NAME: the run's config, metrics (and earlier stages'), newest c
 train() {  # train NAME MIN [ARGS]: a paper-preset run in $RUNS/NAME with a wall-clock budget
   local name=$1 minutes=$2 rc=0
   shift 2
-  ensure_wheels
+  ensure_machine
   python3 train.py --preset "$PRESET" --run-dir "$RUNS/$name" --time-budget-min "$minutes" \
     --run.no-progress --run.checkpoint-every 10 "$@" 2>&1 | tee "$RUNS/$name.log" || rc=$?
   mkdir -p "$RUNS/$name" && mv "$RUNS/$name.log" "$RUNS/$name/train.log"
@@ -99,7 +111,7 @@ case $mode in
       echo "ARMS: two arms have the same name: ${names[*]}" >&2
       exit 2
     fi
-    ensure_wheels  # once, before the arms start in parallel
+    ensure_machine  # once, before the arms start in parallel
     fraction=$(python3 -c "print(round(0.9 / ${#arms[@]}, 2))")
     export XLA_PYTHON_CLIENT_MEM_FRACTION=$fraction
     pids=() status=0
@@ -126,7 +138,7 @@ case $mode in
     exit $status
     ;;
   eval)
-    ensure_wheels
+    ensure_machine
     ensure_run  # a fresh machine evaluates the committed checkpoint
     python3 -m lf2wb_jax.evaluate "$RUNS/deltanet" "$@" 2>&1 | tee "$OUT/eval.log"
     tar czf "$OUT/eval.tgz" -C "$RUNS/deltanet" eval

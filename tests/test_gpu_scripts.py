@@ -28,7 +28,7 @@ def test_script_parses(script):
     assert out.returncode == 0, out.stderr
 
 
-def _compare(tmp_path: Path, arms: str) -> subprocess.CompletedProcess:
+def _compare(tmp_path: Path, arms: str, **extra: str) -> subprocess.CompletedProcess:
     """`gpu_train.sh compare` with a `python3` on PATH that only records that it was called."""
     stub = tmp_path / "bin"
     stub.mkdir(exist_ok=True)
@@ -41,7 +41,10 @@ def _compare(tmp_path: Path, arms: str) -> subprocess.CompletedProcess:
         OUT=str(tmp_path / "out"),
         RUNS=str(tmp_path / "r"),
         PATH=f"{stub}{os.pathsep}{os.environ['PATH']}",
+        LF2WB_JAX_CACHE=str(tmp_path / "cache"),  # not this machine's own cache
+        JAX_CACHE_ARCHIVE=str(tmp_path / "none.tgz"),
     )
+    env.update(extra)
     return subprocess.run(
         ["bash", "benchmarks/gpu_train.sh", "compare", "0.1"],
         cwd=REPO,
@@ -79,6 +82,33 @@ def test_compare_passes_an_arms_items_as_separate_arguments(tmp_path):
     assert len(trains) == 1, calls
     assert " --env.control.default-pose-hind 0 -0.75 1.3 --seed=3 " in f" {trains[0]} ", trains
     assert f"--run-dir {tmp_path / 'r' / 'hind'}" in trains[0]
+
+
+def test_the_compilation_cache_goes_to_out_and_comes_back_from_a_carried_archive(tmp_path):
+    """Every call leaves the machine's JAX cache in OUT (15 MiB parts); a carried archive fills
+    an empty cache before anything compiles, and a warm machine's own cache is kept."""
+    import tarfile
+
+    cache = tmp_path / "cache"
+    (cache / "sub").mkdir(parents=True)
+    (cache / "sub" / "entry").write_bytes(os.urandom(1000))  # as XLA writes: binary, nested
+    out = _compare(tmp_path, "a=--seed=1")  # the stub trains nothing, so pack fails: exit 1
+    assert out.returncode == 1 and "saved the JAX compilation cache" in out.stdout, out.stderr
+    parts = sorted((tmp_path / "out").glob("jax_cache.tgz.*"))
+    assert [p.name for p in parts] == ["jax_cache.tgz.00"]
+    archive = tmp_path / "carried.tgz"
+    archive.write_bytes(b"".join(p.read_bytes() for p in parts))
+    with tarfile.open(archive) as tar:
+        assert "./sub/entry" in tar.getnames()
+    fresh = tmp_path / "fresh"
+    again = _compare(
+        tmp_path, "a=--seed=1", LF2WB_JAX_CACHE=str(fresh), JAX_CACHE_ARCHIVE=str(archive)
+    )
+    assert "restored the JAX compilation cache" in again.stdout, again.stderr
+    assert (fresh / "sub" / "entry").read_bytes() == (cache / "sub" / "entry").read_bytes()
+    (cache / "sub" / "entry").write_bytes(b"newer")  # a warm machine: its own cache wins
+    kept = _compare(tmp_path, "a=--seed=1", JAX_CACHE_ARCHIVE=str(archive))
+    assert "restored" not in kept.stdout and (cache / "sub" / "entry").read_bytes() == b"newer"
 
 
 def _memory_gpu(tmp_path: Path, parts: str | None) -> tuple[subprocess.CompletedProcess, list[str]]:
