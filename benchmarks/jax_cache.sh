@@ -15,7 +15,8 @@ restore_cache() {  # restore_cache: the carried archive into $LF2WB_JAX_CACHE, i
   fi
   mkdir -p "$LF2WB_JAX_CACHE"
   tar xzf "$JAX_CACHE_ARCHIVE" -C "$LF2WB_JAX_CACHE" &&
-    echo "restored the JAX compilation cache from $JAX_CACHE_ARCHIVE ($(du -sh "$LF2WB_JAX_CACHE" | cut -f1))"
+    echo "restored the JAX compilation cache from $JAX_CACHE_ARCHIVE" \
+      "($(du -sh "$LF2WB_JAX_CACHE" | cut -f1))"
 }
 
 save_cache() {  # save_cache: $LF2WB_JAX_CACHE into $OUT/jax_cache.tgz.NN, if it holds anything

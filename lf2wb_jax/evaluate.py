@@ -13,22 +13,23 @@ so several runs meet the same lanes, speeds and randomised physics.
 
 A trial succeeds when it runs the whole protocol without termination and its backward travel
 over the ground of its forward walk reaches 90% of the commanded backward distance
-(`protocols.success`; backing onto the unseen ground behind the start does not count). Reported per cell: success
-rate with its 95% interval, backward-phase body/leg collisions with the terrain, termination
-causes, the estimator's backward-phase map RMSE (pooled over steps before any fall), and where
-failures happen: falls going forward and walking back, and the backward travel over the
-commanded distance (a policy that falls going forward has not yet been tested on its memory).
-`--zero-memory-at-switch` also runs every cell's trials with the estimator state reset to its
-initial state at the first backward step (any backbone) and reports that beside the normal run;
-`--tracking` also runs each protocol on flat lanes and reports mean |v_x - v_cmd| per phase.
+(`protocols.success`; backing onto the unseen ground behind the start does not count). Reported
+per cell: success rate with its 95% interval, backward-phase body/leg collisions with the
+terrain, termination causes, the estimator's backward-phase map RMSE (pooled over steps before
+any fall), and where failures happen: falls going forward and walking back, and the backward
+travel over the commanded distance (a policy that falls going forward has not yet been tested on
+its memory). `--zero-memory-at-switch` also runs every cell's trials with the estimator state
+reset to its initial state at the first backward step (any backbone) and reports that beside the
+normal run; `--tracking` also runs each protocol on flat lanes and reports mean |v_x - v_cmd|
+per phase.
 
 Per run, in RUN_DIR/eval/ (one run: --out-dir if given): evaluation.md, evaluation.csv,
 evaluation_trials.csv (one row per trial: outcome, end step, positions), evaluation_traces.npz
-and evaluation_rmse.png (and evaluation_tracking.csv with --tracking; an
-older one is removed without it). With several runs, also
-comparison.md/.csv/_trials.csv/_traces.npz/_rmse.png in --out-dir (default: beside the first run). The
-command says where it writes before it starts, shows a progress bar over the rollout batches,
-announces each compile, and lists the files it wrote at the end.
+and evaluation_rmse.png (and evaluation_tracking.csv with --tracking; an older one is removed
+without it). With several runs, also comparison.md/.csv/_trials.csv/_traces.npz/_rmse.png in
+--out-dir (default: beside the first run). The command says where it writes before it starts,
+shows a progress bar over the rollout batches, announces each compile, and lists the files it
+wrote at the end.
 """
 
 from __future__ import annotations

@@ -21,8 +21,9 @@ import ipaddress
 import socket
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, NamedTuple
+from typing import Annotated, Any, NamedTuple
 
 import matplotlib
 import mujoco
@@ -503,6 +504,47 @@ def find_chromium() -> str:
     return path
 
 
+@contextlib.contextmanager
+def browser_page(
+    rec: Recording, size: tuple[int, int] = (1280, 720), timeout_s: float = 120.0
+) -> Iterator[tuple[Any, RolloutScene, dict[str, int]]]:
+    """A headless Chromium page of `size` = (width, height) pixels showing `rec` from a private
+    server, loaded and connected: yields (playwright page, scene, view), view the 3D view's box
+    {x, y, width, height} in page pixels (left of the GUI panel, below the software-WebGL toast)."""
+    chromium = find_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with contextlib.redirect_stdout(io.StringIO()):  # no address banner for a private server
+        server, scene = serve(rec, "127.0.0.1", free_port(), lighting="simple")
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=chromium, args=list(CHROMIUM_ARGS))
+            try:
+                page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+                page.set_default_timeout(timeout_s * 1000)
+                page.goto(f"http://127.0.0.1:{server.get_port()}")
+                page.locator("canvas").first.wait_for()
+                # Loaded: the GUI was built from the server's messages and the client is known.
+                page.get_by_text("Frame", exact=True).wait_for()
+                deadline = time.monotonic() + timeout_s
+                while not server.get_clients() and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                panel = page.get_by_text("Timeline", exact=True).bounding_box()
+                if not server.get_clients() or panel is None:
+                    raise RuntimeError(
+                        f"screenshots: the browser did not connect to the viewer within "
+                        f"{timeout_s:g} s (timeout_s)"
+                    )
+                top = 160  # below the "software WebGL" toast
+                yield page, scene, {"x": 0, "y": top, "width": int(panel["x"]) - 20,
+                                    "height": size[1] - top}  # fmt: skip
+            finally:
+                browser.close()
+    finally:
+        with contextlib.redirect_stdout(io.StringIO()):
+            server.stop()
+
+
 def screenshots(
     rec: Recording,
     frames: tuple[int, ...],
@@ -515,47 +557,15 @@ def screenshots(
     bad = [t for t in frames if not 0 <= t < rec.num_frames]
     if not frames or bad:
         raise ValueError(f"frames must be in [0, {rec.num_frames}) and not empty, got {frames}")
-    chromium = find_chromium()
-    from playwright.sync_api import sync_playwright
-
-    with contextlib.redirect_stdout(io.StringIO()):  # no address banner for a private server
-        server, scene = serve(rec, "127.0.0.1", free_port(), lighting="simple")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    try:
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=chromium, args=list(CHROMIUM_ARGS))
-            try:
-                page = browser.new_page(viewport={"width": size[0], "height": size[1]})
-                page.set_default_timeout(timeout_s * 1000)
-                page.goto(f"http://127.0.0.1:{server.get_port()}")
-                canvas = page.locator("canvas").first
-                canvas.wait_for()
-                page.get_by_text("Frame", exact=True).wait_for()
-                deadline = time.monotonic() + timeout_s
-                while not server.get_clients() and time.monotonic() < deadline:
-                    time.sleep(0.1)
-                panel = page.get_by_text("Timeline", exact=True).bounding_box()
-                if not server.get_clients() or panel is None:
-                    raise RuntimeError(
-                        f"screenshots: the browser did not connect to the viewer within "
-                        f"{timeout_s:g} s (timeout_s)"
-                    )
-                # The 3D view only: left of the GUI panel, below the "software WebGL" toast.
-                panel_x = int(panel["x"]) - 20
-                clip = {"x": 0, "y": 160, "width": panel_x, "height": size[1] - 160}
-                for t in frames:
-                    scene.show(t)
-                    time.sleep(2.0)  # the frame's messages reach the browser and are drawn
-                    path = out_dir / f"frame_{t:04d}.png"
-                    page.screenshot(path=str(path), clip=clip)
-                    paths.append(path)
-            finally:
-                browser.close()
-    finally:
-        with contextlib.redirect_stdout(io.StringIO()):
-            server.stop()
+    with browser_page(rec, size, timeout_s) as (page, scene, view):
+        for t in frames:
+            scene.show(t)
+            time.sleep(2.0)  # the frame's messages reach the browser and are drawn
+            paths.append(out_dir / f"frame_{t:04d}.png")
+            page.screenshot(path=str(paths[-1]), clip=view)
     return paths
 
 
@@ -682,9 +692,11 @@ def main(args: ViewerArgs) -> None:
     if args.export is not None:
         print(f"exported to {export(rec, args.export)}")
     if args.screenshot is not None:
-        if max(args.frames) >= rec.num_frames:
-            cli.fail("viewer", f"--frames {args.frames}: the rollout has {rec.num_frames} frames")
-        for path in screenshots(rec, args.frames, args.screenshot):
+        try:
+            paths = screenshots(rec, args.frames, args.screenshot)
+        except ValueError as err:  # a frame past the rollout's end, known only now
+            cli.fail("viewer", f"--frames: {err}")
+        for path in paths:
             print(f"screenshot: {path}")
     if args.no_serve:
         return

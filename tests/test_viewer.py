@@ -233,44 +233,25 @@ def _png_to_array(png: bytes) -> np.ndarray:
     CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install chromium)"
 )
 def test_headless_chromium_loads_the_scene_and_the_slider_changes_it(rec):
-    from playwright.sync_api import sync_playwright
-
-    # "simple" lighting: software WebGL would spend ~30 s prefiltering the HDR environment map.
-    server, scene = viewer.serve(rec, host="127.0.0.1", port=viewer.free_port(), lighting="simple")
-    args = list(viewer.CHROMIUM_ARGS)
-    try:
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=args)
-            try:
-                page = browser.new_page(viewport={"width": 960, "height": 540})
-                page.set_default_timeout(60_000)
-                page.goto(f"http://127.0.0.1:{server.get_port()}")
-                canvas = page.locator("canvas").first
-                canvas.wait_for()
-                # Loaded: the GUI was built from the server's messages and the client is known.
-                page.get_by_text("Frame", exact=True).wait_for()
-                deadline = time.monotonic() + 60
-                while not server.get_clients() and time.monotonic() < deadline:
-                    time.sleep(0.1)
-                # Compare only the 3D view: left of the GUI panel, which shows frame text too.
-                panel_x = int(page.get_by_text("Timeline", exact=True).bounding_box()["x"]) - 20
-                crop = (slice(160, None), slice(0, panel_x))  # below the "software WebGL" toast
-                first = _wait_for_drawn(canvas, crop, deadline)
-                assert first.std() > 5 and len(np.unique(first.reshape(-1, 3), axis=0)) > 20
-                slider = page.get_by_role("slider").first  # the frame slider comes first
-                slider.focus()
-                page.keyboard.press("End")  # the slider's own keyboard handling: to the last frame
-                while scene.frame != rec.num_frames - 1 and time.monotonic() < deadline:
-                    time.sleep(0.1)
-                assert scene.frame == rec.num_frames - 1
-                page.get_by_text("ended: timeout").wait_for()
-                second = _wait_for_change(canvas, crop, first, deadline)
-                changed = np.abs(second - first).max(-1) > 30
-                assert changed.mean() > 0.002  # the robot moved (and the camera followed it)
-            finally:
-                browser.close()
-    finally:
-        server.stop()
+    # "simple" lighting (browser_page's): software WebGL would spend ~30 s prefiltering the HDR
+    # environment map.
+    with viewer.browser_page(rec, size=(960, 540), timeout_s=60) as (page, scene, view):
+        deadline = time.monotonic() + 60
+        canvas = page.locator("canvas").first
+        # Compare only the 3D view: left of the GUI panel, which shows frame text too.
+        crop = (slice(view["y"], None), slice(0, view["width"]))
+        first = _wait_for_drawn(canvas, crop, deadline)
+        assert first.std() > 5 and len(np.unique(first.reshape(-1, 3), axis=0)) > 20
+        slider = page.get_by_role("slider").first  # the frame slider comes first
+        slider.focus()
+        page.keyboard.press("End")  # the slider's own keyboard handling: to the last frame
+        while scene.frame != rec.num_frames - 1 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert scene.frame == rec.num_frames - 1
+        page.get_by_text("ended: timeout").wait_for()
+        second = _wait_for_change(canvas, crop, first, deadline)
+        changed = np.abs(second - first).max(-1) > 30
+        assert changed.mean() > 0.002  # the robot moved (and the camera followed it)
 
 
 def test_screenshot_frames_are_checked_before_a_browser_starts(rec, tmp_path):
