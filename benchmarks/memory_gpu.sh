@@ -1,20 +1,22 @@
 #!/usr/bin/env bash
-# Issue 17 at full size in one GPU call, about 5.5 minutes of one H100 (7 with margins; how it
-# was estimated: docs/memory.md): the terrain-memory benchmark with 3 seeds per backbone, the
-# pauses and the recall curve (notebook 01 runs it), the estimator's training-side cost over
-# horizons 80-640 (bench_estimator --part train) and notebook 02 (which reuses notebook 01's
-# estimators). docs/memory.md explains every output.
+# Issue 17 at full size on the GPU (estimated at 5.5 minutes of one H100, docs/memory.md; session
+# 25 measured that notebook 01 alone takes more than 10): the terrain-memory benchmark with 3
+# seeds per backbone, the pauses and the recall curve (notebook 01 runs it), the estimator's
+# training-side cost over horizons 80-640 (bench_estimator --part train) and notebook 02 (which
+# reuses notebook 01's estimators). docs/memory.md explains every output.
 #
 #   bash benchmarks/memory_gpu.sh OUT_DIR        # on the GPU machine, from the repository root
 #
-# Into OUT_DIR (3 files): memory_gpu.tgz (extract at the repository root: docs/img/nb0*_*.png,
-# docs/tables/nb0*_*.md|csv, docs/tables/bench_estimator_train_gpu.md, and the raw outputs under
-# runs/memory_gpu/), memory_gpu_log.txt (everything printed, with timings) and
+# Into OUT_DIR (3 files, 4 with the probe): memory_gpu.tgz (extract at the repository root:
+# docs/img/nb0*_*.png, docs/tables/nb0*_*.md|csv, docs/tables/bench_estimator_train_gpu.md, and
+# the raw outputs under runs/memory_gpu/), memory_gpu_log.txt (everything printed, with timings) and
 # memory_gpu_summary.md (the tables, for a first look). Each part runs under a time limit cut to
 # what is left of MEMORY_GPU_BUDGET_S (default 530 s after the install), so a part that runs
 # long costs the parts after it, never the bundle. MEMORY_GPU_SIZE=tiny runs the same steps at
 # the CPU sizes (a smoke test of this script; nothing is written to docs/ then).
-# MEMORY_GPU_PARTS names the parts to run (default "notebook01 estimator notebook02"); a call
+# MEMORY_GPU_PARTS names the parts to run (default "notebook01 estimator notebook02"; "probe",
+# only when named, times the benchmark's training step into OUT_DIR/bench_memory_train.md, and
+# MEMORY_GPU_SEED_BATCHING=map runs the notebooks' seeds one after another in it); a call
 # without notebook01 keeps its raw outputs, which notebook 02 reuses (benchmarks/gpu_combo.sh runs
 # the notebooks beside training and the timing part alone afterwards). MEMORY_GPU_NB01_S raises
 # notebook 01's own limit (360 s) where it shares the GPU.
@@ -25,12 +27,18 @@ SIZE=${MEMORY_GPU_SIZE:-full}
 PARTS=" ${MEMORY_GPU_PARTS:-notebook01 estimator notebook02} "
 RESERVE_S=15 # kept for bundling
 for part in $PARTS; do
-  case $part in notebook01 | estimator | notebook02) ;; *)
-    echo "MEMORY_GPU_PARTS: unknown part '$part' (notebook01, estimator, notebook02)" >&2
+  case $part in probe | notebook01 | estimator | notebook02) ;; *)
+    echo "MEMORY_GPU_PARTS: unknown part '$part' (probe, notebook01, estimator, notebook02)" >&2
     exit 2
     ;;
   esac
 done
+SEED_BATCHING=${MEMORY_GPU_SEED_BATCHING:-${LF2WB_SEED_BATCHING:-vmap}}
+case $SEED_BATCHING in vmap | map) ;; *)
+  echo "MEMORY_GPU_SEED_BATCHING: unknown layout '$SEED_BATCHING' (vmap, map)" >&2
+  exit 2
+  ;;
+esac
 mkdir -p "$OUT"
 OUT=$(cd "$OUT" && pwd)
 RAW=runs/memory_gpu # raw outputs, inside the repository so the tar carries repo-relative paths
@@ -38,6 +46,7 @@ RAW=runs/memory_gpu # raw outputs, inside the repository so the tar carries repo
 mkdir -p "$RAW" docs/img docs/tables
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export LF2WB_NOTEBOOK_SIZE=$SIZE LF2WB_NOTEBOOK_OUT=$PWD/$RAW LF2WB_JAX_CACHE=/tmp/memory_gpu_jax
+export LF2WB_SEED_BATCHING=$SEED_BATCHING # the notebooks' seed layout (notebooks/_common.py)
 EST_TABLE=docs/tables/bench_estimator_train_gpu.md
 [ "$SIZE" = full ] || EST_TABLE=$RAW/bench_estimator_train_$SIZE.md
 log=$OUT/memory_gpu_log.txt
@@ -69,7 +78,13 @@ step() { # step NAME LIMIT_S CMD...: run with min(LIMIT_S, what is left) seconds
   git status --short 2>/dev/null | head -40
 } | tee -a "$log"
 
-# 1. The memory benchmark (seeds, pauses, recall) through notebook 01: ~3.6 min (4.9 with margins).
+# 0. (named only) DeltaNet's training step per window, seeds vmapped / mapped, at the notebooks'
+#    true fp32 and at TF32: which of the two makes notebook 01 slow, and how long it then takes.
+step probe 240 python benchmarks/bench_memory_train.py --size "$SIZE" --windows 5 \
+  --backbones deltanet --precision highest,default --out "$OUT/bench_memory_train.md"
+# 1. The memory benchmark (seeds, pauses, recall) through notebook 01. Estimated at 3.6 min, it
+#    did not finish DeltaNet's training (the first of five backbones) in 360 s on session 25's
+#    H100: run the probe first.
 step notebook01 "${MEMORY_GPU_NB01_S:-360}" python notebooks/01_backbones_terrain_memory.py
 # 2. fwd+bwd time and memory per backbone, Transformer-XL over horizons 80-640: ~0.9 min (1.2).
 step estimator 120 python benchmarks/bench_estimator.py --size "$SIZE" --part train --out "$EST_TABLE"

@@ -67,6 +67,17 @@ def init_curriculum(
     return CurriculumState(level=level, terrain_type=terrain_type)
 
 
+def level_sums_by_type(
+    level: jax.Array, terrain_type: jax.Array, num_types: int
+) -> tuple[jax.Array, jax.Array]:
+    """Level sums and env counts per terrain type, float32 [num_types] each, of [N] lanes.
+
+    Sums rather than means, so that devices can add theirs before dividing."""
+    onehot = terrain_type[:, None] == jnp.arange(num_types, dtype=terrain_type.dtype)[None, :]
+    sums = jnp.sum(jnp.where(onehot, level[:, None], 0), axis=0).astype(jnp.float32)
+    return sums, jnp.sum(onehot, axis=0).astype(jnp.float32)
+
+
 def update_curriculum(
     state: CurriculumState,
     done: jax.Array,

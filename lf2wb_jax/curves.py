@@ -2,10 +2,10 @@
 
 Reads RUN_DIR/metrics.jsonl (one row per iteration, resumed segments included) and, for a run
 warm-started with `--init-from`, the stages before it (RUN_DIR/history.jsonl, written by the
-trainer), and plots reward per step, finished-episode length, mean terrain level, the
-estimator's map error and the backward progress against env steps, plus the reward against
-training minutes (the sum of iteration times: compiles and machine starts excluded), all
-summed over the stages. Several run directories are overlaid (a schedule comparison).
+trainer), and plots reward per step, finished-episode length, the terrain level (the mean and,
+for one run, each terrain type's where the rows have it), the estimator's map error and the
+backward progress against env steps, plus the reward against training minutes (the sum of
+iteration times: compiles and machine starts excluded), all summed over the stages. Several run directories are overlaid (a schedule comparison).
 `--learner PNG` adds the learner's health (learning rate, the KLs that drive it, the estimator's
 drift between rollouts, saturated actor means); `--no-history` plots each run's own rows only.
 """
@@ -37,6 +37,7 @@ LEARNER_PANELS: tuple[tuple[str, str, bool], ...] = (
     ("ppo/action_mean_absmax", "largest |actor mean| (action units)", True),
     ("ppo/mean_beyond_bound", "share of samples with a mean past the bound", False),
 )
+LEVEL_BY_TYPE = "curriculum/level/"  # + a terrain type: that type's mean level (session 25)
 STAGE_KEY = "history/stage"  # index of the run (0 = the first warm-start source) a row is from
 
 
@@ -108,15 +109,43 @@ def plot_curves(
         steps = cumulative_env_steps(run) / 1e6
         for ax, (key, name) in zip(axes.flat, PANELS, strict=False):
             ax.plot(steps, signal(run, key), lw=1.2, color=color, label=label or None)
+            if key == "curriculum/level_mean" and len(runs) == 1:
+                _plot_level_by_type(ax, steps, run)
             for j in stage_starts(run):  # where a warm-started stage begins
                 ax.axvline(steps[j - 1], color=color, ls=":", lw=0.8)
-            ax.set_title(name, fontsize=10)
+            if not ax.get_title():  # the level panel may have titled itself
+                ax.set_title(name, fontsize=10)
             ax.set_xlabel("env steps (millions)")
         reward = [r.get("rollout/reward_per_step", np.nan) for r in run]
         axes.flat[-1].plot(training_minutes(run), reward, color=color, label=label or None)
     axes.flat[-1].set_title("reward per step", fontsize=10)
     axes.flat[-1].set_xlabel("training minutes (iterations only)")
     return _finish(fig, axes, runs, title, out)
+
+
+def level_type_keys(rows: Sequence[dict]) -> list[str]:
+    """The `curriculum/level/<type>` keys in `rows`, in the order they first appear.
+
+    Rows from before session 25, when the metric was added, have none."""
+    keys: dict[str, None] = {}
+    for r in rows:
+        keys.update((k, None) for k in r if k.startswith(LEVEL_BY_TYPE))
+    return list(keys)
+
+
+def _plot_level_by_type(ax: Any, steps: np.ndarray, rows: Sequence[dict]) -> None:
+    """Each terrain type's mean level as a thin line beside the mean (one run's panel)."""
+    keys = level_type_keys(rows)
+    if not keys:
+        return
+    ax.lines[0].set_label("all lanes")  # the mean, drawn first
+    ax.lines[0].set_zorder(3)
+    for j, key in enumerate(keys):
+        ax.plot(
+            steps, signal(rows, key), lw=0.8, color=f"C{j + 1}", label=key[len(LEVEL_BY_TYPE) :]
+        )
+    ax.set_title("terrain level: all lanes and by type", fontsize=10)
+    ax.legend(fontsize=7, ncol=2, loc="upper left")
 
 
 def plot_learner(

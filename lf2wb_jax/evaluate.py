@@ -21,7 +21,7 @@ travel over the commanded distance (a policy that falls going forward has not ye
 its memory). `--zero-memory-at-switch` also runs every cell's trials with the estimator state
 reset to its initial state at the first backward step (any backbone) and reports that beside the
 normal run; `--tracking` also runs each protocol on flat lanes and reports mean |v_x - v_cmd|
-per phase.
+per phase and how much slower than commanded the robot walks (the speed shortfall).
 
 Per run, in RUN_DIR/eval/ (one run: --out-dir if given): evaluation.md, evaluation.csv,
 evaluation_trials.csv (one row per trial: outcome, end step, positions), evaluation_traces.npz
@@ -312,6 +312,11 @@ class Tracking:
     forward_error: np.ndarray  # [N] m/s, NaN for a trial with no such step
     backward_error: np.ndarray  # [N] m/s
     terminated: np.ndarray  # bool [N]
+    # [N] m/s over the same steps: the mean of |v_cmd| - sign(v_cmd) v_x, how much slower than
+    # commanded the robot walks (negative: faster). The error says how far off, this which way:
+    # a backward shortfall of 10% of the command leaves a trial short of success's 90% travel.
+    forward_shortfall: np.ndarray | None = None
+    backward_shortfall: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -333,24 +338,32 @@ class Tracking:
         """Backward phase: (mean over trials, standard deviation across trials, trials counted)."""
         return self._stats(self.backward_error)
 
+    def shortfalls(self) -> tuple[tuple[float, float, int], tuple[float, float, int]]:
+        """Forward and backward speed shortfall (m/s): (mean, sd across trials, trials) each."""
+        nan = np.full(self.n, np.nan)
+        fwd, bwd = self.forward_shortfall, self.backward_shortfall
+        return self._stats(nan if fwd is None else fwd), self._stats(nan if bwd is None else bwd)
+
 
 def tracking_from_records(
     protocol: P.Protocol, sched: P.Schedule, rec: dict, settle_s: float
 ) -> Tracking:
     """Per-trial tracking errors from the rollout records (host arrays [N, T]: vx, cmd_vx,
     alive, terminated); the first `settle_s` seconds of each phase are left out."""
-    err = np.abs(rec["vx"].astype(np.float64) - rec["cmd_vx"])
+    vx = rec["vx"].astype(np.float64)
+    err = np.abs(vx - rec["cmd_vx"])
+    short = np.abs(rec["cmd_vx"]) - np.sign(rec["cmd_vx"]) * vx
     t = np.arange(err.shape[1])
     settle = round(settle_s / sched.dt)
     n_f = sched.forward_steps
     valid = rec["alive"] & ~rec["terminated"]  # a step that ends in a fall measures nothing
 
-    def phase_mean(mask: np.ndarray) -> np.ndarray:
+    def phase_mean(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
         m = valid & mask[None, :]
         count = m.sum(axis=1)
         with np.errstate(invalid="ignore"):
             return np.where(
-                count > 0, np.where(m, err, 0.0).sum(axis=1) / np.maximum(count, 1), np.nan
+                count > 0, np.where(m, values, 0.0).sum(axis=1) / np.maximum(count, 1), np.nan
             )
 
     forward = (t >= settle) & (t < n_f)
@@ -358,9 +371,11 @@ def tracking_from_records(
     return Tracking(
         protocol,
         settle_s,
-        phase_mean(forward),
-        phase_mean(backward),
+        phase_mean(err, forward),
+        phase_mean(err, backward),
         rec["terminated"].any(axis=1),
+        phase_mean(short, forward),
+        phase_mean(short, backward),
     )
 
 
@@ -539,9 +554,11 @@ def evaluate_tracking(
         rec = runner.trials(rollout, key, 0, lanes, label=label)
         tr = tracking_from_records(protocol, sched, rec, cfg.tracking_settle_s)
         (fm, fs, _), (bm, bs, _) = tr.forward(), tr.backward()
+        (fsh, _, _), (bsh, _, _) = tr.shortfalls()
         log(
             f"  {protocol.label} flat: |v_x - v_cmd| forward {fm:.3f} ± {fs:.3f} m/s, "
-            f"backward {bm:.3f} ± {bs:.3f} m/s ({int(tr.terminated.sum())} of {tr.n} terminated)"
+            f"backward {bm:.3f} ± {bs:.3f} m/s; slower than commanded by {fsh:.3f} / {bsh:.3f} "
+            f"m/s ({int(tr.terminated.sum())} of {tr.n} terminated)"
         )
         out.append(tr)
     return out
@@ -582,12 +599,15 @@ def paper_table(rows: Sequence[tuple[str, list[Cell]]], value: Callable[[Cell], 
 def tracking_table(rows: Sequence[tuple[str, list[Tracking]]]) -> str:
     """Markdown: a row per run and protocol, mean ± sd across trials of |v_x - v_cmd| per phase."""
     head = ["Estimator backbone", "protocol", "trials", "terminated",
-            "forward |v_x - v_cmd| (m/s)", "backward |v_x - v_cmd| (m/s)"]  # fmt: skip
+            "forward |v_x - v_cmd| (m/s)", "backward |v_x - v_cmd| (m/s)",
+            "forward shortfall (m/s)", "backward shortfall (m/s)"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for label, tracks in rows:
         for t in tracks:
+            short_f, short_b = t.shortfalls()
             cols = [label, t.protocol.label, str(t.n), str(int(t.terminated.sum())),
-                    _fmt_mean_sd(t.forward()), _fmt_mean_sd(t.backward())]  # fmt: skip
+                    _fmt_mean_sd(t.forward()), _fmt_mean_sd(t.backward()),
+                    _fmt_mean_sd(short_f), _fmt_mean_sd(short_b)]  # fmt: skip
             lines.append("| " + " | ".join(cols) + " |")
     return "\n".join(lines)
 
@@ -650,7 +670,8 @@ def write_tables(
             f"Mean over the steps of each phase of |v_x - v_cmd| (torso-frame forward velocity "
             f"against the command, m/s), leaving out the first {cfg.tracking_settle_s:g} s of each "
             f"phase and any step after a fall; mean ± standard deviation across {cfg.trials} "
-            "trials (`--tracking`).\n",
+            "trials (`--tracking`). The shortfall is the mean of |v_cmd| - sign(v_cmd) v_x over "
+            "the same steps: how much slower than commanded it walks (negative: faster).\n",
             tracking_table(tracking),
         ]
     paths["markdown"].write_text("\n".join(md) + "\n")
@@ -689,14 +710,16 @@ def write_tables(
             w.writerow(["run", "protocol", "forward_s", "backward_s", "trials", "terminated",
                         "settle_s", "forward_mean_mps", "forward_sd_mps", "forward_trials",
                         "backward_mean_mps", "backward_sd_mps", "backward_trials",
+                        "forward_shortfall_mps", "backward_shortfall_mps",
                         "device"])  # fmt: skip
             for label, tracks in tracking:
                 for t in tracks:
                     (fm, fs, fn), (bm, bs, bn) = t.forward(), t.backward()
+                    (fsh, _, _), (bsh, _, _) = t.shortfalls()
                     w.writerow([label, t.protocol.name, t.protocol.forward_s,
                                 t.protocol.backward_s, t.n, int(t.terminated.sum()), t.settle_s,
                                 f"{fm:.5f}", f"{fs:.5f}", fn, f"{bm:.5f}", f"{bs:.5f}", bn,
-                                device])  # fmt: skip
+                                f"{fsh:.5f}", f"{bsh:.5f}", device])  # fmt: skip
     write_trials(paths["trials_csv"], rows)
     traces = {
         f"{label}/{c.protocol.name}/{c.delta:g}": P.mean_trace(c.rmse[:, c.forward_steps :])
@@ -843,7 +866,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
     ap.add_argument(
         "--tracking",
         action="store_true",
-        help="also run each protocol on flat lanes and report mean |v_x - v_cmd| per phase",
+        help="also run each protocol on flat lanes and report mean |v_x - v_cmd| and the speed "
+        "shortfall (|v_cmd| - sign(v_cmd) v_x) per phase",
     )
     ap.add_argument(
         "--tracking-settle-s",

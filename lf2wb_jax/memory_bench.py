@@ -12,7 +12,8 @@ parameter counts matched by `networks.backbones`) is trained as the trainer trai
   lambda_m |m_hat - m|^2 + lambda_v |v_hat - v|^2 (squared norms averaged over steps, the map
   target clipped to +-map_target_clip m as `ppo.PPOConfig` does), proprio normalised by fixed
   dataset statistics;
-- `seeds` training seeds per backbone, trained together (vmapped): each seed has its own
+- `seeds` training seeds per backbone, trained in one compiled step (vmapped, or one after another
+  with `--seed-batching map`): each seed has its own
   initialisation and its own stream order over the same rendered training episodes
   (`--train-seed` splits them over runs: `--train-seed 1 --seeds 2` adds seeds 1-2 to a
   `--seeds 1` run, while `--seed` also moves the episodes and the evaluation walks, and
@@ -65,6 +66,8 @@ from networks import estimator as est_lib
 TRAIN_TERRAIN_TYPES = ("steps", "stairs", "gaps", "mixed", "offset_gaps")
 # Recall-curve summary ranges, in units of 2 x recall_bin_m: [0, 1), [1, 2), [2, 4), ... [64, 128).
 RECALL_SUMMARY_EDGES = (0, 1, 2, 4, 8, 16, 32, 64, 128)
+# BenchConfig.seed_batching's choices: how the training seeds share one compiled step.
+SEED_BATCHING = ("vmap", "map")
 # BenchConfig fields that change how the estimators are trained (the key of a saved estimator).
 _EVAL_ONLY_FIELDS = (
     "backbones", "protocols", "p5_backward_s", "deltas", "eval_lanes", "render_batch", "pauses",
@@ -91,7 +94,13 @@ class BenchConfig:
     rows: int = 64  # parallel streams (the trainer's environments) per seed
     window: int = 320  # K (the trainer's window length)
     updates: int = 600  # windows trained per backbone and seed = Adam steps
-    seeds: int = 3  # training seeds per backbone: seed, seed + 1, ... (trained together)
+    seeds: int = 3  # training seeds per backbone: seed, seed + 1, ... (trained in one step)
+    # How the seeds share that step (SEED_BATCHING): "vmap" batches them (each layer's weights get
+    # a seed axis, so a convolution becomes a grouped one), "map" runs them one after another in
+    # it (`lax.map`: plain convolutions on one seed's streams at a time). The same estimators
+    # either way (a test), so it is not part of a saved estimator's key; only the speed differs,
+    # which `benchmarks/bench_memory_train.py` measures (docs/memory.md, session 25).
+    seed_batching: str = "vmap"
     learning_rate: float = 1e-3
     max_grad_norm: float = 1.0
     map_coef: float = 1.0  # lambda_m (the trainer's PPOConfig.map_coef)
@@ -127,6 +136,11 @@ class BenchConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"BenchConfig.{name} must be a positive int, got {value!r}")
+        if self.seed_batching not in SEED_BATCHING:
+            raise ValueError(
+                f"BenchConfig.seed_batching must be one of {SEED_BATCHING}, got "
+                f"{self.seed_batching!r}"
+            )
         if self.train_seed is not None and (
             not isinstance(self.train_seed, int) or self.train_seed < 0
         ):
@@ -513,6 +527,9 @@ class Trained(NamedTuple):
     final_loss: tuple[float, ...]  # last training window's map RMSE (m), per seed
     seconds: float
     seeds: tuple[int, ...]
+    # The layout its seeds trained in (BenchConfig.seed_batching): not part of a saved
+    # estimator's key, but it sets `seconds`; files from before the field say "vmap".
+    seed_batching: str = "vmap"
 
 
 def _normalised(norm: nz.NormaliserState, obs: dict) -> dict:
@@ -567,10 +584,12 @@ def estimator_loss(
 
 
 def make_train_step(est: Any, cfg: BenchConfig, length: int) -> Callable:
-    """The jitted training step of every seed at once: (params [S], opt_state [S], state [S],
-    ids [S, rows, E], offsets [S, rows], data, normaliser, window u) -> (params, opt_state,
-    state, map MSE [S]); `length` is the training episode's steps. The data are arguments, not
-    closed-over constants: nothing large is baked into the program."""
+    """The jitted training step of all seeds: (params [S], opt_state [S], state [S], ids [S, rows,
+    E], offsets [S, rows], data, normaliser, window u) -> (params, opt_state, state, map MSE [S]).
+
+    The seeds are vmapped, or run one after another with `cfg.seed_batching = "map"`; `length`
+    is the training episode's steps. The data are arguments, not closed-over constants: nothing
+    large is baked into the program."""
     max_frames = max_window_frames(cfg.window, cfg.walk.camera.update_every)
     opt = _optimizer(cfg)
 
@@ -592,7 +611,14 @@ def make_train_step(est: Any, cfg: BenchConfig, length: int) -> Callable:
         new = optax.apply_updates(params, updates)
         return new, opt_state, jax.lax.stop_gradient(state), map_mse
 
-    return jax.jit(jax.vmap(one_seed, in_axes=(0, 0, 0, 0, 0, None, None, None)))
+    if cfg.seed_batching == "vmap":
+        return jax.jit(jax.vmap(one_seed, in_axes=(0, 0, 0, 0, 0, None, None, None)))
+
+    def each_seed(params, opt_state, state, ids, offsets, data, norm, u):  # noqa: ANN001, ANN202
+        per_seed = (params, opt_state, state, ids, offsets)
+        return jax.lax.map(lambda xs: one_seed(*xs, data, norm, u), per_seed)
+
+    return jax.jit(each_seed)
 
 
 def init_training(
@@ -621,8 +647,10 @@ def init_training(
 def train_backbone(
     kind: str, cfg: BenchConfig, data: scripted.Episode, log: Callable[[str], None] = print
 ) -> Trained:
-    """Train one backbone's estimator for every training seed at once (vmapped) on the stacked
-    training episodes `data` [N, T, ...]; seeds differ in initialisation and stream order."""
+    """Train one backbone's estimator for every training seed on the stacked episodes `data`.
+
+    `data` is [N, T, ...]; the seeds (in one step, `cfg.seed_batching`) differ in initialisation
+    and stream order."""
     est = est_lib.Estimator(estimator_config(cfg.estimator, kind))
     norm = proprio_normaliser(data)
     params, opt_state, state, ids, offsets = init_training(est, cfg, data, norm)
@@ -653,6 +681,7 @@ def train_backbone(
         tuple(float(v) for v in np.sqrt(np.asarray(mse))),
         seconds,
         cfg.training_seeds(),
+        cfg.seed_batching,
     )
 
 
@@ -667,6 +696,7 @@ def training_key(cfg: BenchConfig, kind: str) -> str:
     # saved before the field existed still load; any other first training seed is in it.
     if cfg.train_seed in (None, cfg.seed):
         fields.pop("train_seed")
+    fields.pop("seed_batching")  # how the seeds share a program, not what they learn
     # The training walk's resolved durations: P5's backward time is an evaluation field except
     # where P5 is also the training walk.
     fields["train_schedule"] = dataclasses.asdict(cfg.train_protocol())
@@ -684,6 +714,7 @@ def save_trained(path: Path, cfg: BenchConfig, trained: Trained) -> Path:
         "final_loss": list(trained.final_loss),
         "seconds": trained.seconds,
         "seeds": list(trained.seeds),
+        "seed_batching": trained.seed_batching,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(serialization.msgpack_serialize(blob))
@@ -716,6 +747,7 @@ def _trained_from_blob(cfg: BenchConfig, kind: str, blob: dict) -> Trained:
         tuple(float(v) for v in blob["final_loss"]),
         float(blob["seconds"]),
         tuple(int(s) for s in blob["seeds"]),
+        str(blob.get("seed_batching", "vmap")),
     )
 
 
@@ -831,6 +863,10 @@ def gather_trained(cfg: BenchConfig, kind: str, sources: Sequence[Path]) -> Trai
         "final_loss": [b["final_loss"][i] for _, i, b in by_seed.values()],
         "seconds": sum(seconds_per_file.values()),
         "seeds": list(by_seed),
+        # One layout if the sources agree, else theirs in seed order ("vmap+map").
+        "seed_batching": "+".join(
+            dict.fromkeys(str(b.get("seed_batching", "vmap")) for _, _, b in by_seed.values())
+        ),
     }
     return _trained_from_blob(cfg, kind, merged)
 
@@ -1448,7 +1484,7 @@ def write_outputs(
     seeds = ", ".join(str(s) for s in cfg.training_seeds())
     params = "\n".join(
         f"| {t.kind} | {t.params_total} | {t.params_backbone} | "
-        f"{' '.join(f'{v:.4f}' for v in t.final_loss)} | {t.seconds:.1f} |"
+        f"{' '.join(f'{v:.4f}' for v in t.final_loss)} | {t.seconds:.1f} ({t.seed_batching}) |"
         for t in trained
     )
     pause_label = pause_cells[-1].protocol.label if pause_cells else "-"
@@ -1486,7 +1522,7 @@ def write_outputs(
         f"{recall.far:.2f} m ahead of the base on flat ground; 0 m = in view now), all protocols "
         f"and δ pooled.{zeroed_recall}\n\n{recall_table(recall, cfg)}\n\n"
         "| Backbone | parameters | in backbone | last train map RMSE per seed (m) | train s "
-        "(compiled) |\n"
+        "(compile included; seed layout) |\n"
         f"|---|---|---|---|---|\n{params}\n\n"
         "Timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()) + "\n"
     )
@@ -1615,7 +1651,7 @@ def _config_from_args(args: argparse.Namespace, size: str) -> BenchConfig:
     if args.pauses is not None:
         overrides["pauses"] = _floats(args.pauses, "--pauses")
     for name in ("p5_backward_s", "updates", "seeds", "eval_lanes", "train_lanes", "rows", "seed",
-                 "train_seed", "pause_protocol"):  # fmt: skip
+                 "train_seed", "pause_protocol", "seed_batching"):  # fmt: skip
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     if args.train_protocol is not None:
@@ -1656,6 +1692,12 @@ def make_parser() -> argparse.ArgumentParser:
         "--updates", type=int, default=None, help="Adam steps per backbone and seed (full: 600)"
     )
     ap.add_argument("--seeds", type=int, default=None, help="training seeds per backbone")
+    ap.add_argument(
+        "--seed-batching",
+        choices=SEED_BATCHING,
+        default=None,
+        help="train the seeds vmapped in one step (default) or one after another in it (map)",
+    )
     ap.add_argument(
         "--pauses", default=None, help="seconds standing before the backward phase, e.g. 0,5,10,20"
     )

@@ -35,6 +35,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from envs.curriculum import level_sums_by_type
 from lf2wb_jax import normalizer as nz
 from networks.actor_critic import (
     critic_extras,
@@ -610,15 +611,34 @@ def collect_window(
     metrics.update(dedup_metrics)
     for name, v in env_metrics.items():
         metrics[f"env/{name}"] = _reduce(jnp.mean(v), axis_name)
-    curriculum = env_state.info.get("curriculum") if isinstance(env_state.info, dict) else None
-    level = (
-        curriculum.get("level")
-        if isinstance(curriculum, dict)
-        else getattr(curriculum, "level", None)
-    )
-    if level is not None:
-        metrics["curriculum/level_mean"] = _reduce(jnp.mean(level.astype(jnp.float32)), axis_name)
+    metrics.update(_curriculum_metrics(cfg, env, env_state, axis_name))
     return new_state, window, metrics
+
+
+def _curriculum_metrics(
+    cfg: PPOConfig, env: Any, env_state: Any, axis_name: str | None
+) -> dict[str, jax.Array]:
+    """The lanes' mean level, and per terrain type (`curriculum/level/<type>`) where the env
+    names its types: the mean hides which types lag (flat lanes promote on anything)."""
+    info = env_state.info if isinstance(env_state.info, dict) else {}
+    curriculum = info.get("curriculum")
+    get = curriculum.get if isinstance(curriculum, dict) else lambda k: getattr(curriculum, k, None)
+    level, terrain_type = get("level"), get("terrain_type")
+    if level is None:
+        return {}
+    out = {"curriculum/level_mean": _reduce(jnp.mean(level.astype(jnp.float32)), axis_name)}
+    terrain = getattr(getattr(env, "cfg", None), "terrain", None)
+    names = tuple(getattr(terrain, "terrain_types", ()))
+    if terrain_type is None or not names:
+        return out
+    sums, counts = level_sums_by_type(level, terrain_type, len(names))
+    sums, counts = _reduce(sums, axis_name, "sum"), _reduce(counts, axis_name, "sum")
+    # Env i holds type i mod T (envs.curriculum.init_curriculum; a compact resume keeps the
+    # lanes): with fewer envs than types the last types hold none and get no metric (a NaN would
+    # stop training as a divergence).
+    for t, name in enumerate(names[: cfg.num_envs]):
+        out[f"curriculum/level/{name}"] = sums[t] / jnp.maximum(counts[t], 1.0)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -640,6 +660,35 @@ class Batch(NamedTuple):
     ret: jax.Array
     est_start: Any  # [Bm, ...]
     rollout_est: Any = None  # (map, base_vel) [Bm, K, ...] of the rollout, or None
+
+
+def map_region_mse(
+    pred: jax.Array, target: jax.Array, clock: jax.Array | None
+) -> dict[str, jax.Array]:
+    """Map MSE (m^2 per cell) of the front and rear thirds of the map's rows, and of the rear
+    third in the backward phase: what the estimator recalls of ground it walked over.
+
+    pred, target [..., H_m, W_m] (row 0 rearmost, `envs.elevation.map_points`); clock [..., 3]
+    the privileged episode clock (phase first) or None. A map of fewer than 3 rows gives {}."""
+    rows = pred.shape[-2] // 3
+    if rows == 0:
+        return {}
+    sq = jnp.square(pred - target)
+    out = {
+        "loss/map_mse_front": jnp.mean(sq[..., -rows:, :]),
+        "loss/map_mse_rear": jnp.mean(sq[..., :rows, :]),
+    }
+    if clock is not None:
+        # The whole-map mean hides the recall: in the backward phase the rear third is ground
+        # the camera saw only on the way forward (session 25's recordings: gaps there were
+        # predicted 0.5 m shallower than they are).
+        back = (clock[..., 0] > 0.5).astype(jnp.float32)
+        rear = jnp.mean(sq[..., :rows, :], axis=(-2, -1))
+        count = jnp.sum(back)
+        out["loss/map_mse_rear_backward"] = jnp.where(
+            count > 0, jnp.sum(rear * back) / jnp.maximum(count, 1.0), 0.0
+        )
+    return out
 
 
 def minibatch_loss(
@@ -673,6 +722,7 @@ def minibatch_loss(
         est_out, map_target, priv["base_vel"], cfg.map_coef, cfg.vel_coef
     )
     map_mse, vel_mse = est_terms["map_mse"], est_terms["vel_mse"]
+    region_mse = map_region_mse(est_out.map, map_target, priv.get("episode_clock"))
     bound = action_bound(cfg)
     bounds = bounds_loss(mean, bound)
     total = (
@@ -694,6 +744,7 @@ def minibatch_loss(
         "loss/estimator": est_loss,
         "loss/map_mse": map_mse,
         "loss/vel_mse": vel_mse,
+        **region_mse,
         "loss/bounds": bounds,
         "ppo/kl": kl,
         "ppo/kl_bounded": kl_bounded,

@@ -65,9 +65,13 @@ print(f"size={SIZE}  device={nb.device_label()}  outputs in {OUT}")
 
 # %%
 if SIZE == "full":
-    cfg = mb.full_config()
+    cfg = mb.full_config(seed_batching=nb.seed_batching())
 else:
-    cfg = mb.tiny_config(backbones=("deltanet", "linear_attention"), deltas=(0.4, 0.8))
+    cfg = mb.tiny_config(
+        backbones=("deltanet", "linear_attention"),
+        deltas=(0.4, 0.8),
+        seed_batching=nb.seed_batching(),
+    )
 protocols = cfg.protocol_list()
 deltas = P.parse_deltas(cfg.deltas)
 nb.markdown(
@@ -96,16 +100,10 @@ nb.markdown(
 # `nb.trained_dir(SIZE)`, where notebook 02 finds them.
 
 # %%
-log_lines: list[str] = []
-
-
-def log(line: str) -> None:
-    log_lines.append(line)
-    if not line.startswith("  "):  # the per-window training lines are kept, not printed
-        print(line, flush=True)
-
-
-result = mb.run_benchmark(cfg, log, nb.trained_dir(SIZE))
+# Every line is printed as it comes, the training's too (every tenth of its windows, with the
+# seconds so far): a run cut off by a time limit still shows how far it got and at what rate (on
+# the H100 in session 25, 360 s did not finish DeltaNet's 600 windows, and nothing said so).
+result = mb.run_benchmark(cfg, lambda line: print(line, flush=True), nb.trained_dir(SIZE))
 trained, cells = result.trained, result.cells
 paths = mb.write_outputs(OUT, cfg, result, SIZE)
 print("wrote", ", ".join(p.name for p in paths.values()))

@@ -64,6 +64,7 @@ FORWARD_S = (10.0, 20.0, 30.0, 60.0)  # before the size's time scale
 DELTA = 0.6
 
 base = mb.full_config() if SIZE == "full" else mb.tiny_config()
+base = dataclasses.replace(base, seed_batching=nb.seed_batching())
 # (render_batch bounds the ray-casting memory of the 120 s walks; it does not change training)
 cfg = dataclasses.replace(base, backbones=BACKBONES, render_batch=min(base.render_batch, 8))
 dt = cfg.walk.dt

@@ -2,12 +2,15 @@
 
 Each notebook starts with `import _common as nb` (Jupyter runs a notebook with its own folder as
 the working directory), then `nb.setup()`, which puts the repository on `sys.path` (so the
-notebooks run from a plain checkout too), turns on JAX's persistent compilation cache and
-float32 matmuls, as `train.py` and the tests do.
+notebooks run from a plain checkout too), turns on JAX's persistent compilation cache (as
+`train.py` and the tests do) and true float32 matmuls (as the tests do; `train.py` runs at JAX's
+default precision, TF32 on an H100).
 
 The size switch is the environment variable LF2WB_NOTEBOOK_SIZE (`tiny` | `full`; default: tiny
 on a CPU-only machine, full where an accelerator is present). Outputs (figures, tables, run
 directories) go to LF2WB_NOTEBOOK_OUT/<notebook>/ if that is set, else runs/notebooks/<size>/.
+LF2WB_SEED_BATCHING (`vmap` | `map`, default vmap) picks how the memory benchmark's training step
+holds its seeds (`memory_bench.BenchConfig.seed_batching`: the same estimators, another speed).
 At `full` size the figures and tables a notebook `publish`es are also copied into docs/img/ and
 docs/tables/ (named nbNN_*), where the documentation links them; `tiny` runs never touch docs/.
 
@@ -38,6 +41,7 @@ import numpy as np
 SIZES: tuple[str, ...] = ("tiny", "full")
 SIZE_ENV = "LF2WB_NOTEBOOK_SIZE"
 OUT_ENV = "LF2WB_NOTEBOOK_OUT"
+SEED_BATCHING_ENV = "LF2WB_SEED_BATCHING"
 NOTEBOOK_DIR = Path(__file__).resolve().parent
 REPO_ROOT = NOTEBOOK_DIR.parent
 NOTEBOOKS: tuple[str, ...] = tuple(sorted(p.name for p in NOTEBOOK_DIR.glob("[0-9][0-9]_*.py")))
@@ -67,6 +71,16 @@ def notebook_size(default: str | None = None) -> str:
         value = "tiny" if jax.default_backend() == "cpu" else "full"
     if value not in SIZES:
         raise ValueError(f"{SIZE_ENV} must be one of {SIZES}, got {value!r}")
+    return value
+
+
+def seed_batching() -> str:
+    """How the memory benchmark trains its seeds, from LF2WB_SEED_BATCHING (default `vmap`)."""
+    from lf2wb_jax.memory_bench import SEED_BATCHING
+
+    value = os.environ.get(SEED_BATCHING_ENV, "").strip().lower() or "vmap"
+    if value not in SEED_BATCHING:
+        raise ValueError(f"{SEED_BATCHING_ENV} must be one of {SEED_BATCHING}, got {value!r}")
     return value
 
 

@@ -80,3 +80,16 @@ def test_init_spreads_types_and_caps_levels():
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         cu.CurriculumConfig(**kwargs)
+
+
+def test_level_sums_by_type_match_numpy():
+    rng = np.random.default_rng(3)
+    level = rng.integers(0, 10, 37).astype(np.int32)
+    kind = rng.integers(0, 5, 37).astype(np.int32)  # type 5 holds no env
+    sums, counts = jax.jit(cu.level_sums_by_type, static_argnums=2)(
+        jnp.asarray(level), jnp.asarray(kind), 6
+    )
+    assert sums.shape == counts.shape == (6,) and sums.dtype == jnp.float32
+    for t in range(6):
+        np.testing.assert_allclose(sums[t], level[kind == t].sum())
+        np.testing.assert_allclose(counts[t], (kind == t).sum())

@@ -121,3 +121,29 @@ def test_learner_panels_and_no_history(tmp_path, monkeypatch):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="no metrics rows"):
         curves.plot_learner([], tmp_path / "e.png")
+
+
+def test_level_panel_adds_each_terrain_type_for_one_run(tmp_path, monkeypatch):
+    """One run's level panel draws every `curriculum/level/<type>` beside the mean (gaps where
+    older rows lack them); an overlay of several runs draws the means only."""
+    typed = [
+        {**r, "curriculum/level_mean": 1.5, "curriculum/level/flat": 5.0, "curriculum/level/gaps": 0.5}
+        for r in _rows(3)
+    ]  # fmt: skip
+    rows = [{**r, "curriculum/level_mean": 1.0} for r in _rows(2)] + typed
+    assert curves.level_type_keys(rows) == ["curriculum/level/flat", "curriculum/level/gaps"]
+    saved = {}
+    save = curves._save
+
+    def keep(fig, out):  # noqa: ANN001, ANN202
+        saved[Path(out).name] = [line.get_ydata() for line in fig.axes[2].get_lines()]
+        return save(fig, out)
+
+    monkeypatch.setattr(curves, "_save", keep)
+    assert curves.plot_curves(rows, tmp_path / "one.png").read_bytes()[:4] == b"\x89PNG"
+    mean, flat, gaps = saved["one.png"]
+    np.testing.assert_array_equal(mean, [1.0, 1.0, 1.5, 1.5, 1.5])
+    np.testing.assert_array_equal(flat, [np.nan, np.nan, 5.0, 5.0, 5.0])
+    np.testing.assert_array_equal(gaps, [np.nan, np.nan, 0.5, 0.5, 0.5])
+    curves.plot_curves({"a": rows, "b": typed}, tmp_path / "two.png")
+    assert len(saved["two.png"]) == 2  # the two runs' means

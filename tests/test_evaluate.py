@@ -390,6 +390,12 @@ def test_tracking_error_per_phase_from_records():
     mean, sd, n = tr.forward()
     assert (mean, sd, n) == pytest.approx((0.2, 0.1, 3))
     assert tr.backward()[:2] == pytest.approx((0.1, 0.1))
+    # Which way: trial 0 walks 0.1 m/s fast forward and 0.1 m/s slow backward (cmd -0.4, vx
+    # -0.3), trial 1 0.3 slow forward, trial 2 0.2 fast forward and 0.2 slow back at step 6.
+    np.testing.assert_allclose(tr.forward_shortfall, [-0.1, 0.3, -0.2], atol=1e-12)
+    np.testing.assert_allclose(tr.backward_shortfall, [0.1, 0.0, 0.2], atol=1e-12)
+    (f_mean, _, _), (b_mean, _, b_n) = tr.shortfalls()
+    assert (f_mean, b_mean, b_n) == pytest.approx((0.0, 0.1, 3))
 
 
 def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(

@@ -111,7 +111,9 @@ def test_the_compilation_cache_goes_to_out_and_comes_back_from_a_carried_archive
     assert "restored" not in kept.stdout and (cache / "sub" / "entry").read_bytes() == b"newer"
 
 
-def _memory_gpu(tmp_path: Path, parts: str | None) -> tuple[subprocess.CompletedProcess, list[str]]:
+def _memory_gpu(
+    tmp_path: Path, parts: str | None, extra_env: dict[str, str] | None = None
+) -> tuple[subprocess.CompletedProcess, list[str]]:
     """memory_gpu.sh from a scratch copy of the layout, with `python` stubbed to record its calls."""
     (tmp_path / "benchmarks").mkdir(exist_ok=True)
     script = tmp_path / "benchmarks" / "memory_gpu.sh"
@@ -120,10 +122,12 @@ def _memory_gpu(tmp_path: Path, parts: str | None) -> tuple[subprocess.Completed
     stub.mkdir(exist_ok=True)
     calls = tmp_path / "python_calls"
     calls.unlink(missing_ok=True)  # this call's python runs only
-    (stub / "python").write_text(f'#!/bin/sh\necho "$@" >> {calls}\n')
+    (stub / "python").write_text(f'#!/bin/sh\necho "$@ [$LF2WB_SEED_BATCHING]" >> {calls}\n')
     (stub / "python").chmod(0o755)
     env = dict(os.environ, MEMORY_GPU_SIZE="tiny", PATH=f"{stub}{os.pathsep}{os.environ['PATH']}")
-    env.pop("MEMORY_GPU_PARTS", None)
+    for name in ("MEMORY_GPU_PARTS", "MEMORY_GPU_SEED_BATCHING", "LF2WB_SEED_BATCHING"):
+        env.pop(name, None)
+    env.update(extra_env or {})
     if parts is not None:
         env["MEMORY_GPU_PARTS"] = parts
     out = subprocess.run(
@@ -152,6 +156,15 @@ def test_memory_gpu_parts_run_in_order_and_keep_the_estimators_notebook02_reuses
     assert out.returncode == 0, out.stderr
     assert ran == ["benchmarks/bench_estimator.py", "notebooks/02_forgetting_and_overload.py"]
     assert (raw / "estimators.msgpack").exists()  # without notebook 01 the raw outputs stay
+    out, ran = _memory_gpu(tmp_path, "estimator probe")  # the probe runs only when named, first
+    assert out.returncode == 0, out.stderr
+    assert ran == ["benchmarks/bench_memory_train.py", "benchmarks/bench_estimator.py"]
+    calls = (tmp_path / "python_calls").read_text()
+    assert "[vmap]" in calls  # the notebooks' default seed layout
+    _memory_gpu(tmp_path, "notebook02", {"MEMORY_GPU_SEED_BATCHING": "map"})
+    assert "02_forgetting_and_overload.py [map]" in (tmp_path / "python_calls").read_text()
+    out, ran = _memory_gpu(tmp_path, "notebook02", {"MEMORY_GPU_SEED_BATCHING": "mapped"})
+    assert out.returncode == 2 and "unknown layout 'mapped'" in out.stderr and ran == []
     out, ran = _memory_gpu(tmp_path, None)  # the default: all three, a fresh benchmark
     assert out.returncode == 0, out.stderr
     assert ran == [

@@ -678,20 +678,53 @@ def split_seeds():
         )
         for seed in (0, 1)
     ]
-    return cfg, both, alone
+    mapped = mb.train_backbone(
+        "deltanet", dataclasses.replace(cfg, seeds=2, seed_batching="map"), data, log=lambda s: None
+    )
+    return cfg, both, alone, mapped, data
 
 
 def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path, split_seeds):
-    """The vmapped seeds are the same estimators that separate single-seed runs train."""
+    """Seeds trained in one step, vmapped or mapped, are the estimators that separate single-seed
+    runs train; only the vmapped step's convolutions are grouped (a seed axis on the weights)."""
     import jax
 
     from lf2wb_jax import memory_bench as mb
 
-    cfg, both, alones = split_seeds
+    cfg, both, alones, mapped, data = split_seeds
     for i, alone in enumerate(alones):
         for a, b in zip(jax.tree.leaves(both.params), jax.tree.leaves(alone.params), strict=True):
             np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b)[0], rtol=2e-4, atol=2e-6)
         assert both.final_loss[i] == pytest.approx(alone.final_loss[0], rel=1e-4)
+    # Seeds run one after another inside the step (seed_batching="map"): the same estimators.
+    for a, b in zip(jax.tree.leaves(both.params), jax.tree.leaves(mapped.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-6)
+    assert mapped.final_loss == pytest.approx(both.final_loss, rel=1e-4)
+    assert (both.seed_batching, mapped.seed_batching) == ("vmap", "map")
+    saved = mb.save_trained(tmp_path / "mapped.msgpack", dataclasses.replace(cfg, seeds=2), mapped)
+    again = mb.load_trained(saved, dataclasses.replace(cfg, seeds=2), "deltanet")
+    assert again is not None and again.seed_batching == "map"  # its seconds are map's
+    assert mb.training_key(cfg, "deltanet") == mb.training_key(
+        dataclasses.replace(cfg, seed_batching="map"), "deltanet"
+    )  # either way the saved estimators load
+    with pytest.raises(ValueError, match="seed_batching"):
+        dataclasses.replace(cfg, seed_batching="pmap")
+    # What "map" is for: the lowered step has no grouped convolution (vmap gives one per seed).
+    from networks import estimator as est_lib
+
+    est = est_lib.Estimator(mb.estimator_config(cfg.estimator, "deltanet"))
+    norm = mb.proprio_normaliser(data)
+    groups = {}
+    for mode in mb.SEED_BATCHING:
+        run = dataclasses.replace(cfg, seeds=2, seed_batching=mode)
+        args = mb.init_training(est, run, data, norm)
+        text = (
+            mb.make_train_step(est, run, data.proprio.shape[1])
+            .lower(*args, data, norm, jnp.int32(0))
+            .as_text()
+        )
+        groups[mode] = set(re.findall(r"feature_group_count = (\d+)", text))
+    assert "2" in groups["vmap"] and groups["map"] == {"1"}, groups
     # Saved and loaded back: the same estimators; another training setting does not match.
     path = mb.save_trained(tmp_path / "deltanet.msgpack", dataclasses.replace(cfg, seeds=2), both)
     back = mb.load_trained(path, dataclasses.replace(cfg, seeds=2, deltas=(0.8,)), "deltanet")
@@ -726,7 +759,7 @@ def test_split_runs_gather_into_one_run(tmp_path, split_seeds, capsys):
 
     from lf2wb_jax import memory_bench as mb
 
-    cfg, both, alones = split_seeds
+    cfg, both, alones, _, _ = split_seeds
     two = dataclasses.replace(cfg, seeds=2)
     runs = [tmp_path / "seed0", tmp_path / "seed1"]
     for run, seed, alone in zip(runs, (0, 1), alones, strict=True):

@@ -593,9 +593,18 @@ def test_real_env_window_stores_each_frame_once_and_replays_exactly(tiny_trainer
         s1, w, metrics = ppo.collect_window(cfg, env, nets, s)
         batch = _batch(cfg, nets, s1, w)
         _, aux = ppo.minibatch_loss(s1.params, cfg, nets, s1.normaliser, batch)
-        return w, metrics, aux
+        return w, metrics, aux, s1.env_state.info["curriculum"]
 
-    window, metrics, aux = fast_call(run, state)
+    window, metrics, aux, lanes = fast_call(run, state)
+    # The curriculum's metrics: the mean level, and each terrain type's against NumPy.
+    level, kind = np.asarray(lanes["level"], float), np.asarray(lanes["terrain_type"])
+    np.testing.assert_allclose(metrics["curriculum/level_mean"], level.mean(), rtol=1e-6)
+    names = env.cfg.terrain.terrain_types
+    for t, name in enumerate(names):
+        key = f"curriculum/level/{name}"
+        assert (key in metrics) == (t < cfg.num_envs), key
+        if t < cfg.num_envs:
+            np.testing.assert_allclose(metrics[key], level[kind == t].mean(), rtol=1e-6)
     k, b = cfg.window_length, cfg.num_envs
     assert window.obs["depth"].shape[:2] == (1 + -(-(k - 1) // period), b)
     assert window.obs["depth_frame_index"].shape == (k, b)
@@ -603,3 +612,52 @@ def test_real_env_window_stores_each_frame_once_and_replays_exactly(tiny_trainer
     assert float(metrics["rollout/depth_dedup_exact"]) == 1.0
     np.testing.assert_allclose(aux["ppo/kl"], 0.0, atol=1e-6)
     np.testing.assert_allclose(aux["ppo/clip_fraction"], 0.0)
+
+
+def test_curriculum_metrics_add_up_over_devices():
+    """Each terrain type's mean level over all envs, also when the envs are split over devices
+    (a named vmap axis stands in for the mesh's); types no env holds get no metric."""
+    from types import SimpleNamespace
+
+    names = ("flat", "steps", "stairs", "gaps", "mixed", "offset_gaps")
+    env = SimpleNamespace(cfg=SimpleNamespace(terrain=SimpleNamespace(terrain_types=names)))
+    level = np.array([3, 1, 0, 2, 1, 0, 5, 2, 1, 0, 2, 2], np.int32)
+    kind = np.arange(12, dtype=np.int32) % 6  # env i holds type i mod 6, as init_curriculum does
+
+    def metrics(lv, ty, num_envs, axis_name=None):
+        state = SimpleNamespace(info={"curriculum": {"level": lv, "terrain_type": ty}})
+        cfg = SimpleNamespace(num_envs=num_envs)
+        return ppo._curriculum_metrics(cfg, env, state, axis_name)
+
+    one = metrics(jnp.asarray(level), jnp.asarray(kind), 12)
+    two = jax.vmap(lambda lv, ty: metrics(lv, ty, 12, "dev"), axis_name="dev")(
+        jnp.asarray(level.reshape(2, 6)), jnp.asarray(kind.reshape(2, 6))
+    )
+    for t, name in enumerate(names):
+        want = level[kind == t].mean()
+        np.testing.assert_allclose(one[f"curriculum/level/{name}"], want, rtol=1e-6)
+        np.testing.assert_allclose(two[f"curriculum/level/{name}"], [want, want], rtol=1e-6)
+    np.testing.assert_allclose(two["curriculum/level_mean"], [level.mean()] * 2, rtol=1e-6)
+    few = metrics(jnp.asarray(level[:4]), jnp.asarray(kind[:4]), 4)
+    assert sorted(few) == sorted(
+        ["curriculum/level_mean", *(f"curriculum/level/{n}" for n in names[:4])]
+    )
+
+
+def test_map_region_mse_splits_rows_and_the_backward_phase():
+    """Front and rear thirds of the map's rows (row 0 rearmost) against NumPy, and the rear
+    third over the backward-phase steps only; no clock, no backward metric."""
+    rng = np.random.default_rng(0)
+    pred, target = rng.normal(size=(2, 4, 6, 5, 3)).astype(np.float32)  # [B, T, H=5, W]
+    phase = np.zeros((4, 6), np.float32)
+    phase[:, 4:] = 1.0  # the last two steps walk back
+    clock = np.stack([phase, np.zeros_like(phase), np.zeros_like(phase)], -1)
+    out = ppo.map_region_mse(jnp.asarray(pred), jnp.asarray(target), jnp.asarray(clock))
+    sq = (pred - target) ** 2
+    np.testing.assert_allclose(out["loss/map_mse_front"], sq[..., -1:, :].mean(), rtol=1e-5)
+    np.testing.assert_allclose(out["loss/map_mse_rear"], sq[..., :1, :].mean(), rtol=1e-5)
+    np.testing.assert_allclose(
+        out["loss/map_mse_rear_backward"], sq[:, 4:, :1, :].mean(), rtol=1e-5
+    )
+    assert "loss/map_mse_rear_backward" not in ppo.map_region_mse(pred, target, None)
+    assert ppo.map_region_mse(pred[..., :2, :], target[..., :2, :], None) == {}
