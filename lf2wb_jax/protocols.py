@@ -15,7 +15,7 @@ import dataclasses
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -389,6 +389,60 @@ def mean_trace(rmse_t: np.ndarray, alive: np.ndarray | None = None) -> np.ndarra
     total = np.where(a, r, 0.0).sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
+class GapRecall(NamedTuple):
+    """What an estimator's map shows of the gaps around the body, by the cells' body-frame x:
+    per bin [B], the gap cells counted, their mean true and predicted depth below the flat ground
+    of their step (m, negative), and the share predicted deeper than the gap threshold."""
+
+    x: np.ndarray  # [B] bin centres, m (negative: behind the body)
+    count: np.ndarray  # [B] int
+    true_depth: np.ndarray  # [B] m, NaN in an empty bin
+    predicted_depth: np.ndarray  # [B] m
+    detected: np.ndarray  # [B] share in [0, 1]
+
+
+def gap_recall_profile(
+    map_true: np.ndarray,
+    map_pred: np.ndarray,
+    offsets: np.ndarray,
+    steps: np.ndarray,
+    depth_m: float = 0.3,
+    clip_m: float = 1.0,
+    half_width_m: float = 0.25,
+    bin_m: float = 0.1,
+) -> GapRecall:
+    """The gap cells' predicted against true depth by body-frame x, over the selected steps.
+
+    map_true, map_pred [T, H, W] (terrain minus base height, m), offsets [H, W, 2] the cells'
+    body-frame (x, y) (m), steps [T] bool. Per step the flat ground is the median of the clipped
+    true map over the centre columns (|y| <= half_width_m); a gap cell is one of those more than
+    depth_m below it. Depths are relative to that flat ground, the truth clipped to +-clip_m as
+    the estimator's target is. Ahead of the body (x > 0) the camera shows the gaps; behind it
+    (x < 0) only the memory can, and walking back that is the ground the robot steps onto."""
+    truth = np.clip(np.asarray(map_true, np.float64), -clip_m, clip_m)[steps]
+    pred = np.asarray(map_pred, np.float64)[steps]
+    x, y = np.asarray(offsets)[..., 0], np.asarray(offsets)[..., 1]
+    centre = np.abs(y) <= half_width_m
+    edges = np.arange(x.min() - bin_m / 2, x.max() + bin_m, bin_m)
+    n_bins = len(edges) - 1
+    count, true_sum, pred_sum, det = (np.zeros(n_bins) for _ in range(4))
+    if truth.shape[0]:
+        flat = np.median(truth[:, centre], axis=1)[:, None, None]
+        gap = (truth < flat - depth_m) & centre[None]
+        idx = np.digitize(np.broadcast_to(x, truth.shape)[gap], edges) - 1
+        rel_t, rel_p = (truth - flat)[gap], (pred - flat)[gap]
+        count = np.bincount(idx, minlength=n_bins)[:n_bins].astype(float)
+        true_sum = np.bincount(idx, rel_t, n_bins)[:n_bins]
+        pred_sum = np.bincount(idx, rel_p, n_bins)[:n_bins]
+        det = np.bincount(idx, (rel_p < -depth_m).astype(float), n_bins)[:n_bins]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = lambda v: np.where(count > 0, v / np.maximum(count, 1), np.nan)  # noqa: E731
+        return GapRecall(
+            (edges[:-1] + edges[1:]) / 2, count.astype(int), mean(true_sum), mean(pred_sum),
+            mean(det),
+        )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- figure

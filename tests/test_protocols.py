@@ -194,3 +194,51 @@ def test_backward_trace_figure_keeps_its_title_inside_the_image(tmp_path):
     dark = mpimg.imread(path)[..., :3].mean(axis=-1) < 0.5
     assert not dark[:, :2].any() and not dark[:, -2:].any() and not dark[:2].any()
     assert dark[: dark.shape[0] // 8].any()  # the title is there, at the top
+
+
+def test_gap_recall_profile_of_a_crafted_map():
+    """A gap one row wide, seen ahead, then behind: its counted cells, depths relative to the
+    step's flat ground (the truth clipped as the target is) and the share predicted as a gap."""
+    xs = np.array([-0.2, -0.1, 0.0, 0.1, 0.2])  # 5 rows, row 0 rearmost
+    ys = np.array([-0.1, 0.0, 0.1, 0.4])  # the last column is outside the centre band
+    offsets = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
+    flat = -0.33
+    truth = np.full((3, 5, 4), flat)
+    pred = np.full((3, 5, 4), flat)
+    truth[0, 4, :] = -2.0  # step 0: the gap at x = +0.2 (clipped to -1.0: 0.67 below flat)
+    pred[0, 4, :] = -0.9  # ... predicted 0.57 below flat: detected
+    truth[1, 0, :] = -2.0  # step 1: the same gap now at x = -0.2
+    pred[1, 0, :] = -0.43  # ... predicted 0.1 below flat: missed
+    truth[2, 2, :] = -2.0  # step 2 is not selected
+    steps = np.array([True, True, False])
+    r = P.gap_recall_profile(truth, pred, offsets, steps)
+    np.testing.assert_allclose(r.x, xs, atol=1e-9)
+    np.testing.assert_array_equal(r.count, [3, 0, 0, 0, 3])  # 3 centre columns each
+    np.testing.assert_allclose(r.true_depth[[0, 4]], [-0.67, -0.67], atol=1e-9)
+    np.testing.assert_allclose(r.predicted_depth[[0, 4]], [-0.10, -0.57], atol=1e-9)
+    np.testing.assert_allclose(r.detected[[0, 4]], [0.0, 1.0])
+    assert np.isnan(r.true_depth[2]) and np.isnan(r.detected[1])
+    empty = P.gap_recall_profile(truth, pred, offsets, np.zeros(3, bool))
+    assert empty.count.sum() == 0 and np.isnan(empty.predicted_depth).all()
+
+
+def test_recall_profiles_pool_like_one_profile_of_all_steps():
+    """benchmarks/recall_profile.py pools rollouts' profiles: the same as one over every step."""
+    from benchmarks.recall_profile import pool, table
+
+    rng = np.random.default_rng(1)
+    offsets = np.stack(
+        np.meshgrid(np.linspace(-1, 1, 9), np.linspace(-0.2, 0.2, 3), indexing="ij"), -1
+    )
+    truth = np.where(rng.random((40, 9, 3)) < 0.2, -1.5, -0.33)
+    pred = truth * rng.uniform(0.2, 1.0, truth.shape)
+    steps = rng.random(40) < 0.7
+    first, second = steps.copy(), steps.copy()
+    first[20:], second[:20] = False, False
+    both = P.gap_recall_profile(truth, pred, offsets, steps)
+    pooled = pool([P.gap_recall_profile(truth, pred, offsets, s) for s in (first, second)])
+    np.testing.assert_array_equal(pooled.count, both.count)
+    for field in ("true_depth", "predicted_depth", "detected"):
+        np.testing.assert_allclose(getattr(pooled, field), getattr(both, field), atol=1e-12)
+    text = table(both, both, "### t")
+    assert text.count("\n| ") == 1 + int((both.count >= 30).sum())  # header + rows

@@ -1,0 +1,141 @@
+"""What a trained policy's estimator shows of the gaps around the body, ahead and behind.
+
+    python benchmarks/recall_profile.py pretrained/deltanet                     # 8 rollouts, CPU ~15 min
+    python benchmarks/recall_profile.py RUN --types gaps --deltas 0.2 --seeds 4 --out recall.md
+
+Rolls the checkpoint's deterministic policy out under a protocol (P1) on lanes of each terrain
+type x difficulty x seed (`recording.record_loaded_policy`, the viewer's rollout), and pools
+`protocols.gap_recall_profile` over them: per 0.1 m of body-frame x, the gap cells seen, their
+true and predicted depth below the flat ground around them, and the share predicted as gaps, in
+the forward and in the backward phase. Ahead (x > 0) the camera shows the gaps; behind (x < 0)
+only the estimator's memory can, and walking back that is the ground the robot steps onto
+(session 25: predicted gaps fade to nothing within about 0.8 m behind the body). Steps after a
+fall are left out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks._report import emit  # noqa: E402
+from lf2wb_jax import protocols as P  # noqa: E402
+from lf2wb_jax.jax_setup import device_description, enable_compilation_cache  # noqa: E402
+
+MIN_CELLS = 30  # bins with fewer gap cells than this are left out of the table
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("run_dir", type=Path, help="training run directory (or pretrained/deltanet)")
+    p.add_argument("--protocol", default="P1")
+    p.add_argument("--types", default="gaps,offset_gaps", help="comma list of terrain types")
+    p.add_argument("--deltas", default="0.11,0.22", help="comma list in (0, 1]")
+    p.add_argument("--seeds", type=int, default=2, help="rollouts per type and delta (seeds 0..)")
+    p.add_argument("--out", type=Path, default=None, help="also write the table here")
+    args = p.parse_args(argv)
+    from envs.terrain import TERRAIN_TYPES
+
+    args.types = [t.strip() for t in args.types.split(",") if t.strip()]
+    bad = [t for t in args.types if t not in TERRAIN_TYPES]
+    if bad or not args.types:
+        p.error(f"--types: unknown or empty {bad or args.types}; known {', '.join(TERRAIN_TYPES)}")
+    try:
+        args.deltas = P.parse_deltas(args.deltas)
+        P.get_protocols([args.protocol])
+    except ValueError as err:
+        p.error(str(err))
+    if args.seeds < 1:
+        p.error(f"--seeds must be >= 1, got {args.seeds}")
+    return args
+
+
+def pool(profiles: list[P.GapRecall]) -> P.GapRecall:
+    """Several rollouts' profiles (same bins) as one: count-weighted means."""
+    count = np.sum([r.count for r in profiles], axis=0)
+
+    def mean(field: str) -> np.ndarray:
+        total = np.sum([np.nan_to_num(getattr(r, field)) * r.count for r in profiles], axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+    return P.GapRecall(
+        profiles[0].x, count, mean("true_depth"), mean("predicted_depth"), mean("detected")
+    )
+
+
+def table(forward: P.GapRecall, backward: P.GapRecall, title: str) -> str:
+    """Markdown: a row per x bin with enough gap cells in either phase."""
+    rows = [
+        title,
+        "",
+        "| body-frame x (m) | forward: gap cells | true depth (m) | predicted (m) | seen as gap "
+        "| backward: gap cells | true depth (m) | predicted (m) | seen as gap |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+
+    def cells(r: P.GapRecall, i: int) -> str:
+        if r.count[i] < MIN_CELLS:
+            return f"{r.count[i]} | | |"
+        return (
+            f"{r.count[i]} | {r.true_depth[i]:+.2f} | {r.predicted_depth[i]:+.2f} | "
+            f"{r.detected[i]:.2f}"
+        )
+
+    for i in range(len(forward.x))[::-1]:  # ahead first
+        if max(forward.count[i], backward.count[i]) >= MIN_CELLS:
+            rows.append(f"| {forward.x[i]:+.2f} | {cells(forward, i)} | {cells(backward, i)} |")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Record the rollouts, pool their profiles, print (and with --out write) the table."""
+    args = _parse(argv)
+    enable_compilation_cache()
+    from lf2wb_jax import train
+    from lf2wb_jax.recording import record_loaded_policy
+
+    policy = train.load_policy(args.run_dir)
+    phases: dict[int, list[P.GapRecall]] = {P.FORWARD: [], P.BACKWARD: []}
+    for kind in args.types:
+        for delta in args.deltas:
+            for seed in range(args.seeds):
+                rec = record_loaded_policy(
+                    policy, args.protocol, delta, seed, kind, run_dir=args.run_dir
+                )
+                end = rec.done_step if rec.done_step >= 0 else len(rec.phase)
+                alive = np.arange(len(rec.phase)) < end
+                for phase, found in phases.items():
+                    found.append(
+                        P.gap_recall_profile(
+                            rec.map_true,
+                            rec.map_pred,
+                            rec.map_offsets,
+                            alive & (rec.phase == phase),
+                        )
+                    )
+                print(
+                    f"{kind} delta={delta:g} seed {seed}: "
+                    + (
+                        f"ended at step {end} ({rec.termination})"
+                        if end < len(rec.phase)
+                        else "ran"
+                    )
+                    + f", x {rec.base_pos[0, 0]:.2f} -> max {rec.base_pos[:end, 0].max():.2f} m",
+                    flush=True,
+                )
+    title = (
+        f"### Gap recall of {args.run_dir} ({args.protocol}; {', '.join(args.types)}; delta "
+        f"{', '.join(f'{d:g}' for d in args.deltas)}; {args.seeds} seeds each; "
+        f"{device_description()})"
+    )
+    emit(table(pool(phases[P.FORWARD]), pool(phases[P.BACKWARD]), title), args.out)
+
+
+if __name__ == "__main__":
+    main()
