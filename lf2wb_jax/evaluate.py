@@ -315,8 +315,8 @@ class Tracking:
     # [N] m/s over the same steps: the mean of |v_cmd| - sign(v_cmd) v_x, how much slower than
     # commanded the robot walks (negative: faster). The error says how far off, this which way:
     # a backward shortfall of 10% of the command leaves a trial short of success's 90% travel.
-    forward_shortfall: np.ndarray | None = None
-    backward_shortfall: np.ndarray | None = None
+    forward_shortfall: np.ndarray
+    backward_shortfall: np.ndarray
 
     @property
     def n(self) -> int:
@@ -340,9 +340,7 @@ class Tracking:
 
     def shortfalls(self) -> tuple[tuple[float, float, int], tuple[float, float, int]]:
         """Forward and backward speed shortfall (m/s): (mean, sd across trials, trials) each."""
-        nan = np.full(self.n, np.nan)
-        fwd, bwd = self.forward_shortfall, self.backward_shortfall
-        return self._stats(nan if fwd is None else fwd), self._stats(nan if bwd is None else bwd)
+        return self._stats(self.forward_shortfall), self._stats(self.backward_shortfall)
 
 
 def tracking_from_records(
