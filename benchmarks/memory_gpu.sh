@@ -9,8 +9,8 @@
 #
 # Into OUT_DIR (3 files, 4 with the probe): memory_gpu.tgz (extract at the repository root:
 # docs/img/nb0*_*.png, docs/tables/nb0*_*.md|csv, docs/tables/bench_estimator_train_gpu.md, and
-# the raw outputs under runs/memory_gpu/), memory_gpu_log.txt (everything printed, with timings) and
-# memory_gpu_summary.md (the tables, for a first look). Each part runs under a time limit cut to
+# the raw outputs under runs/memory_gpu/), memory_gpu_log.txt (everything printed, with
+# timings) and memory_gpu_summary.md (the tables, for a first look). Each part runs under a time limit cut to
 # what is left of MEMORY_GPU_BUDGET_S (default 530 s after the install), so a part that runs
 # long costs the parts after it, never the bundle. MEMORY_GPU_SIZE=tiny runs the same steps at
 # the CPU sizes (a smoke test of this script; nothing is written to docs/ then).

@@ -1,6 +1,6 @@
 """What a trained policy's estimator shows of the gaps around the body, ahead and behind.
 
-    python benchmarks/recall_profile.py pretrained/deltanet                     # 8 rollouts, CPU ~15 min
+    python benchmarks/recall_profile.py pretrained/deltanet     # 8 rollouts, about 15 min on a CPU
     python benchmarks/recall_profile.py RUN --types gaps --deltas 0.2 --seeds 4 --out recall.md
 
 Rolls the checkpoint's deterministic policy out under a protocol (P1) on lanes of each terrain

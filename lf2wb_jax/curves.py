@@ -5,7 +5,8 @@ warm-started with `--init-from`, the stages before it (RUN_DIR/history.jsonl, wr
 trainer), and plots reward per step, finished-episode length, the terrain level (the mean and,
 for one run, each terrain type's where the rows have it), the estimator's map error and the
 backward progress against env steps, plus the reward against training minutes (the sum of
-iteration times: compiles and machine starts excluded), all summed over the stages. Several run directories are overlaid (a schedule comparison).
+iteration times: compiles and machine starts excluded), all summed over the stages. Several run
+directories are overlaid (a schedule comparison).
 `--learner PNG` adds the learner's health (learning rate, the KLs that drive it, the estimator's
 drift between rollouts, saturated actor means); `--no-history` plots each run's own rows only.
 """
