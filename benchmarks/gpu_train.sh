@@ -16,7 +16,9 @@
 #   bash benchmarks/gpu_train.sh continue MIN [ARGS] resume runs/deltanet (this machine, if warm) or
 #                                                    pretrained/deltanet (the committed compact one);
 #                                                    the run's config.json gives the defaults;
-#                                                    ARGS change fields that a resume may change
+#                                                    ARGS change fields that a resume may change;
+#                                                    FROM=NAME first makes a compare arm of this
+#                                                    warm machine runs/deltanet (bit-exact resume)
 #   bash benchmarks/gpu_train.sh eval [ARGS]         evaluate runs/deltanet (ARGS go to evaluate)
 #
 #   e.g. ARMS="feet=--env.control.collision=feet shanks=--env.control.collision=feet_shanks"
@@ -129,6 +131,14 @@ case $mode in
   start | continue)
     minutes=${1:?minutes}
     shift
+    if [ -n "${FROM:-}" ]; then  # continue a compare arm: it becomes the run start/continue use
+      if [ "$mode" != continue ] || [ ! -d "$RUNS/$FROM/checkpoints" ]; then
+        echo "FROM=$FROM: only 'continue' takes it, and $RUNS/$FROM/checkpoints must exist" \
+          "(an arm of a compare on this machine)" >&2
+        exit 2
+      fi
+      rm -rf "${RUNS:?}/deltanet" && cp -r "$RUNS/$FROM" "$RUNS/deltanet"
+    fi
     resume=()
     [ "$mode" = continue ] && ensure_run && resume=(--resume)
     # A failed run still packs what it saved (its last checkpoint, or at least its log).

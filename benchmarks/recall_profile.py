@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,12 @@ from lf2wb_jax import protocols as P  # noqa: E402
 from lf2wb_jax.jax_setup import device_description, enable_compilation_cache  # noqa: E402
 
 MIN_CELLS = 30  # bins with fewer gap cells than this are left out of the table
+# (name, lo, hi) of body-frame x (m): the camera's view, under the body, the ground walked over
+REGIONS = (
+    ("ahead, 0.3 to 1.3 m", 0.3, 1.3),
+    ("under the body, -0.3 to 0.3 m", -0.3, 0.3),
+    ("behind, -1.3 to -0.3 m", -1.3, -0.3),
+)
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
@@ -37,6 +44,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--types", default="gaps,offset_gaps", help="comma list of terrain types")
     p.add_argument("--deltas", default="0.11,0.22", help="comma list in (0, 1]")
     p.add_argument("--seeds", type=int, default=2, help="rollouts per type and delta (seeds 0..)")
+    p.add_argument("--early-s", type=float, default=2.0, help="the backward phase's first part (s)")
     p.add_argument("--out", type=Path, default=None, help="also write the table here")
     args = p.parse_args(argv)
     from envs.terrain import TERRAIN_TYPES
@@ -52,6 +60,8 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         p.error(str(err))
     if args.seeds < 1:
         p.error(f"--seeds must be >= 1, got {args.seeds}")
+    if not args.early_s > 0:
+        p.error(f"--early-s must be > 0 s, got {args.early_s}")
     return args
 
 
@@ -64,13 +74,31 @@ def pool(profiles: list[P.GapRecall]) -> P.GapRecall:
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(count > 0, total / np.maximum(count, 1), np.nan)
 
-    return P.GapRecall(
-        profiles[0].x, count, mean("true_depth"), mean("predicted_depth"), mean("detected")
+    steps = sum(r.steps for r in profiles)
+    mass = lambda field: (  # noqa: E731
+        np.sum([getattr(r, field) * r.steps for r in profiles], axis=0) / max(steps, 1)
     )
+    return P.GapRecall(
+        profiles[0].x, count, mean("true_depth"), mean("predicted_depth"), mean("detected"),
+        mass("true_mass"), mass("predicted_mass"), steps,
+    )  # fmt: skip
 
 
-def table(forward: P.GapRecall, backward: P.GapRecall, title: str) -> str:
-    """Markdown: a row per x bin with enough gap cells in either phase."""
+def _seen(r: P.GapRecall, lo: float, hi: float) -> float:
+    """The share of the gap cells in bins with centres in [lo, hi) m predicted as gaps."""
+    sel = (r.x >= lo) & (r.x < hi) & (r.count > 0)
+    n = float(np.sum(r.count[sel]))
+    return float(np.sum(r.detected[sel] * r.count[sel])) / n if n else float("nan")
+
+
+def table(
+    forward: P.GapRecall,
+    backward: P.GapRecall,
+    title: str,
+    extra: Mapping[str, P.GapRecall] | None = None,
+) -> str:
+    """Markdown: a row per x bin with enough gap cells in either phase, then a region summary
+    of these two and the `extra` profiles (name -> profile, e.g. parts of the backward phase)."""
     rows = [
         title,
         "",
@@ -90,6 +118,22 @@ def table(forward: P.GapRecall, backward: P.GapRecall, title: str) -> str:
     for i in range(len(forward.x))[::-1]:  # ahead first
         if max(forward.count[i], backward.count[i]) >= MIN_CELLS:
             rows.append(f"| {forward.x[i]:+.2f} | {cells(forward, i)} | {cells(backward, i)} |")
+    groups = {"forward": forward, "backward": backward, **dict(extra or {})}
+    head = "| region of body-frame x | " + " | ".join(groups) + " |"
+    rule = "|---|" + "---:|" * len(groups)
+    rows += [
+        "",
+        "By region and phase: the share of the gap cells predicted as gaps, and the share of the"
+        " gaps' depth below the flat ground that the map keeps, summed over the gap cells and"
+        " their rims 0.2 m either side along x (1: kept, blurred or not; 0: the map shows flat"
+        " ground; `protocols.kept_mass`), as seen / kept:",
+        "",
+        head,
+        rule,
+    ]
+    for name, lo, hi in REGIONS:
+        cells_ = [f"{_seen(r, lo, hi):.2f} / {P.kept_mass(r, lo, hi):.2f}" for r in groups.values()]
+        rows.append(f"| {name} | " + " | ".join(cells_) + " |")
     return "\n".join(rows)
 
 
@@ -102,6 +146,11 @@ def main(argv: list[str] | None = None) -> None:
 
     policy = train.load_policy(args.run_dir)
     phases: dict[int, list[P.GapRecall]] = {P.FORWARD: [], P.BACKWARD: []}
+    early_name, late_name = (
+        f"backward, first {args.early_s:g} s",
+        f"backward, after {args.early_s:g} s",
+    )
+    parts: dict[str, list[P.GapRecall]] = {early_name: [], late_name: []}
     for kind in args.types:
         for delta in args.deltas:
             for seed in range(args.seeds):
@@ -110,15 +159,16 @@ def main(argv: list[str] | None = None) -> None:
                 )
                 end = rec.done_step if rec.done_step >= 0 else len(rec.phase)
                 alive = np.arange(len(rec.phase)) < end
+                profile = lambda sel, rec=rec: P.gap_recall_profile(  # noqa: E731
+                    rec.map_true, rec.map_pred, rec.map_offsets, sel
+                )
                 for phase, found in phases.items():
-                    found.append(
-                        P.gap_recall_profile(
-                            rec.map_true,
-                            rec.map_pred,
-                            rec.map_offsets,
-                            alive & (rec.phase == phase),
-                        )
-                    )
+                    found.append(profile(alive & (rec.phase == phase)))
+                # Right after the switch the ground behind was seen seconds ago; later, longer.
+                back = alive & (rec.phase == P.BACKWARD)
+                since = np.cumsum(rec.phase == P.BACKWARD) * rec.dt
+                parts[early_name].append(profile(back & (since <= args.early_s)))
+                parts[late_name].append(profile(back & (since > args.early_s)))
                 print(
                     f"{kind} delta={delta:g} seed {seed}: "
                     + (
@@ -134,7 +184,8 @@ def main(argv: list[str] | None = None) -> None:
         f"{', '.join(f'{d:g}' for d in args.deltas)}; {args.seeds} seeds each; "
         f"{device_description()})"
     )
-    emit(table(pool(phases[P.FORWARD]), pool(phases[P.BACKWARD]), title), args.out)
+    extra = {name: pool(found) for name, found in parts.items()}
+    emit(table(pool(phases[P.FORWARD]), pool(phases[P.BACKWARD]), title, extra), args.out)
 
 
 if __name__ == "__main__":

@@ -19,8 +19,8 @@ terrain, termination causes, the estimator's backward-phase map RMSE (pooled ove
 any fall), and where failures happen: falls going forward and walking back, and the backward
 travel over the commanded distance (a policy that falls going forward has not yet been tested on
 its memory). `--zero-memory-at-switch` also runs every cell's trials with the estimator state
-reset to its initial state at the first backward step (any backbone) and reports that beside the
-normal run; `--tracking` also runs each protocol on flat lanes and reports mean |v_x - v_cmd|
+reset to its initial state at the first backward step (any backbone), branched from the same
+forward walk at the switch, and reports that beside the normal run; `--tracking` also runs each protocol on flat lanes and reports mean |v_x - v_cmd|
 per phase and how much slower than commanded the robot walks (the speed shortfall).
 
 Per run, in RUN_DIR/eval/ (one run: --out-dir if given): evaluation.md, evaluation.csv,
@@ -75,7 +75,8 @@ class EvalConfig:
     batch: int = 512  # trials simulated at once
     seed: int = EVAL_SEED
     # Also run every cell with the estimator state zeroed at the forward->backward switch (the
-    # memory ablation): same trials, reported beside the normal run.
+    # memory ablation): the same trials, branched at the switch from the same forward walk
+    # (`make_paired_rollout`), reported beside the normal run.
     zero_memory_at_switch: bool = False
     # Also run `trials` trials of each protocol on flat lanes and report velocity tracking.
     tracking: bool = False
@@ -114,21 +115,24 @@ class EvalConfig:
 
     @property
     def runs_per_protocol(self) -> int:
-        """Sets of `trials` trials per protocol: one per delta (twice with the memory zeroed at
-        the switch), plus one on flat lanes with tracking."""
-        zeroed, tracking = int(self.zero_memory_at_switch), int(self.tracking)
-        return len(P.parse_deltas(self.deltas)) * (1 + zeroed) + tracking
+        """Rollout sets of `trials` trials per protocol: one per delta (the memory-zeroed arm, if
+        on, rides in the same rollout from the switch on), plus one on flat lanes with tracking."""
+        return len(P.parse_deltas(self.deltas)) + int(self.tracking)
 
     def planned_batches(self) -> int:
         """Rollout calls of one run with these settings (the progress bar's total)."""
         return len(self.protocol_list()) * self.runs_per_protocol * self.batches_per_cell
 
     def planned_env_steps(self) -> int:
-        """Env steps of one run with these settings (every trial runs its whole protocol)."""
-        steps = sum(
-            round((p.forward_s + p.backward_s) / P.CONTROL_DT) for p in self.protocol_list()
-        )
-        return steps * self.trials * self.runs_per_protocol
+        """Env steps of one run with these settings (every trial runs its whole protocol; the
+        memory-zeroed arm adds each trial's backward phase once more)."""
+        total = 0
+        for p in self.protocol_list():
+            steps = round((p.forward_s + p.backward_s) / P.CONTROL_DT) * self.runs_per_protocol
+            if self.zero_memory_at_switch:
+                steps += round(p.backward_s / P.CONTROL_DT) * len(P.parse_deltas(self.deltas))
+            total += steps
+        return total * self.trials
 
 
 # ----------------------------------------------------------------------------------------------
@@ -139,6 +143,45 @@ def eval_env_config(env_cfg: Any, protocol: P.Protocol, cfg: EvalConfig) -> Any:
     """The run's env config with the protocol's schedule and one level per delta of eval lanes."""
     types = tuple(cfg.terrain_types[i % len(cfg.terrain_types)] for i in range(cfg.lanes_per_delta))
     return P.protocol_env_config(env_cfg, protocol, cfg.deltas, types, cfg.seed)
+
+
+def _trial_step(env: Any, pol: Any, fresh: Any, zero_at: jax.Array) -> Callable:
+    """One step of a batch of trials as a scan body: carry (state, est_state, alive) [N, ...],
+    x = the step index t; returns the new carry and the step's records [N]."""
+
+    def body(carry: tuple, t: jax.Array) -> tuple:
+        state, est_state, alive = carry
+        n = alive.shape[0]
+        obs = state.obs
+        est_state = jax.tree.map(lambda z, s: jnp.where(t == zero_at, z, s), fresh, est_state)
+        est_state, action, out = pol.act(est_state, obs, jnp.full((n,), t == 0))
+        err = out.map - obs["privileged"]["map"]
+        rmse = jnp.sqrt(jnp.mean(jnp.square(err), axis=(-2, -1)))
+        cmd_vx = state.info["command"][:, 0]
+        phase = state.info["phase"]
+        state = jax.vmap(env.step)(state, action)
+        terminated = (state.done > 0) & (state.info["truncation"] == 0)
+        rec = {
+            "x": state.pipeline_state.qpos[:, 0],
+            "vx": state.obs["privileged"]["base_vel"][:, 0],  # torso frame, after the step
+            "terminated": terminated & alive,
+            "alive": alive,  # alive when the step began (its obs and estimate are valid)
+            "cmd_vx": cmd_vx,
+            "phase": phase,
+            "rmse": rmse,
+            "collision": (state.metrics["body_collisions"] > 0) & alive,
+            "cause": jnp.where(terminated & alive, state.info["termination_cause"], 0),
+        }
+        return (state, est_state, alive & ~terminated), rec
+
+    return body
+
+
+def _reset_trials(env: Any, pol: Any, keys: jax.Array, levels: jax.Array, types: jax.Array):
+    """The scan's initial carry for trials on the given lanes, and the fresh estimator state."""
+    reset = jax.vmap(lambda k, lv, ty: env.reset_on_lane(k, lv, ty, jnp.int32(0), render=True))
+    fresh = pol.estimator.initial_state(keys.shape[0])
+    return (reset(keys, levels, types), fresh, jnp.ones((keys.shape[0],), bool)), fresh
 
 
 def make_rollout(env: Any, policy: Any, num_steps: int) -> Callable[..., dict[str, jax.Array]]:
@@ -159,38 +202,60 @@ def make_rollout(env: Any, policy: Any, num_steps: int) -> Callable[..., dict[st
         zero_at: jax.Array,
     ) -> dict[str, jax.Array]:
         pol = dataclasses.replace(policy, params=params, normaliser=normaliser)
-        reset = jax.vmap(lambda k, lv, ty: env.reset_on_lane(k, lv, ty, jnp.int32(0), render=True))
-        state = reset(keys, levels, types)
-        n = keys.shape[0]
-        fresh = pol.estimator.initial_state(n)
-
-        def body(carry: tuple, t: jax.Array) -> tuple:
-            state, est_state, alive = carry
-            obs = state.obs
-            est_state = jax.tree.map(lambda z, s: jnp.where(t == zero_at, z, s), fresh, est_state)
-            est_state, action, out = pol.act(est_state, obs, jnp.full((n,), t == 0))
-            err = out.map - obs["privileged"]["map"]
-            rmse = jnp.sqrt(jnp.mean(jnp.square(err), axis=(-2, -1)))
-            cmd_vx = state.info["command"][:, 0]
-            phase = state.info["phase"]
-            state = jax.vmap(env.step)(state, action)
-            terminated = (state.done > 0) & (state.info["truncation"] == 0)
-            rec = {
-                "x": state.pipeline_state.qpos[:, 0],
-                "vx": state.obs["privileged"]["base_vel"][:, 0],  # torso frame, after the step
-                "terminated": terminated & alive,
-                "alive": alive,  # alive when the step began (its obs and estimate are valid)
-                "cmd_vx": cmd_vx,
-                "phase": phase,
-                "rmse": rmse,
-                "collision": (state.metrics["body_collisions"] > 0) & alive,
-                "cause": jnp.where(terminated & alive, state.info["termination_cause"], 0),
-            }
-            return (state, est_state, alive & ~terminated), rec
-
-        init = (state, fresh, jnp.ones((n,), bool))
+        init, fresh = _reset_trials(env, pol, keys, levels, types)
+        body = _trial_step(env, pol, fresh, zero_at)
         _, recs = jax.lax.scan(body, init, jnp.arange(num_steps))
         return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), recs)
+
+    return jax.jit(run)
+
+
+def make_paired_rollout(
+    env: Any, policy: Any, num_steps: int, switch: int
+) -> Callable[..., dict[str, jax.Array]]:
+    """Jitted (params, normaliser, keys [N], levels [N], types [N], zero_at []) -> records
+    [2N, T]: rows 0..N-1 keep the memory, rows N..2N-1 are the same trials with the estimator
+    state zeroed at step `switch` (static). `zero_at` is ignored (the signature is
+    `make_rollout`'s).
+
+    Both arms share one forward walk: the steps before `switch` run once and the state at the
+    switch is copied, so the ablation is paired on the same walk. Rerunning the trial with
+    `make_rollout`'s `zero_at` instead is paired only where the simulation is deterministic: on a
+    GPU (H200, session 26) the two forward walks drifted apart (median 0.14 m at the switch, some
+    trials falling in one arm only), which made the arms two samples, not one walk.
+    """
+    if not 0 < switch < num_steps:
+        raise ValueError(f"switch step {switch} must be inside the rollout's 1..{num_steps - 1}")
+
+    def run(
+        params: Any,
+        normaliser: Any,
+        keys: jax.Array,
+        levels: jax.Array,
+        types: jax.Array,
+        zero_at: jax.Array,
+    ) -> dict[str, jax.Array]:
+        del zero_at
+        pol = dataclasses.replace(policy, params=params, normaliser=normaliser)
+        init, fresh = _reset_trials(env, pol, keys, levels, types)
+        never = jnp.int32(-1)
+        carry, forward = jax.lax.scan(_trial_step(env, pol, fresh, never), init, jnp.arange(switch))
+        state, est_state, alive = carry
+        both = lambda a, b: jnp.concatenate([a, b], axis=0)
+        arms = (
+            jax.tree.map(lambda x: both(x, x), state),
+            jax.tree.map(both, est_state, fresh),  # the second copy forgets the forward walk
+            both(alive, alive),
+        )
+        fresh2 = jax.tree.map(both, fresh, fresh)
+        _, backward = jax.lax.scan(
+            _trial_step(env, pol, fresh2, never), arms, jnp.arange(switch, num_steps)
+        )
+        forward = jax.tree.map(
+            lambda x: both(x, x), jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), forward)
+        )
+        backward = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), backward)
+        return jax.tree.map(lambda f, b: jnp.concatenate([f, b], axis=1), forward, backward)
 
     return jax.jit(run)
 
@@ -395,8 +460,11 @@ class _Runner:
         platform = jax.devices()[0].platform
         self.compile_guess = _COMPILE_GUESS_S.get(platform, _COMPILE_GUESS_S["gpu"])
 
-    def compile(self, env: Any, steps: int, what: str) -> Callable[..., dict[str, jax.Array]]:
-        """The rollout of `steps` steps in `env`, compiled for one batch (with a message)."""
+    def compile(
+        self, env: Any, steps: int, what: str, switch: int | None = None
+    ) -> Callable[..., dict[str, jax.Array]]:
+        """The rollout of `steps` steps in `env`, compiled for one batch (with a message); with
+        `switch`, the paired rollout whose second arm zeroes the memory there."""
         b, pol = self.batch, self.policy
         args = (
             pol.params,
@@ -411,7 +479,11 @@ class _Runner:
             f"{self.compile_guess:.0f} s on first run (seconds once cached)"
         )
         t0 = time.perf_counter()
-        compiled = make_rollout(env, pol, steps).lower(*args).compile()
+        if switch is None:
+            rollout = make_rollout(env, pol, steps)
+        else:
+            rollout = make_paired_rollout(env, pol, steps, switch)
+        compiled = rollout.lower(*args).compile()
         self.compile_guess = max(time.perf_counter() - t0, 1.0)
         self.log(f"  compiled in {time.perf_counter() - t0:.1f} s")
         return compiled
@@ -424,8 +496,10 @@ class _Runner:
         lanes: np.ndarray,
         zero_at: int = -1,
         label: str = "",
-    ) -> dict[str, np.ndarray]:
-        """`cfg.trials` trials (keys split from `key`) on lane `lanes[i]` of `level`: records [N, T]."""
+        arms: int = 1,
+    ) -> list[dict[str, np.ndarray]]:
+        """`cfg.trials` trials (keys split from `key`) on lane `lanes[i]` of `level`: records
+        [N, T] per arm (`arms` = 2 for a paired rollout's [2 x batch] rows: memory, zeroed)."""
         cfg, b, pol = self.cfg, self.batch, self.policy
         keys = jax.random.split(key, cfg.trials)
         recs = []
@@ -441,11 +515,14 @@ class _Runner:
                 jnp.asarray(lanes[idx], jnp.int32),
                 jnp.int32(zero_at),
             )
-            recs.append(jax.tree.map(lambda x, m=m: np.asarray(x)[:m], out))
+            out = jax.tree.map(np.asarray, out)
+            recs.append([{k: v[a * b : a * b + m] for k, v in out.items()} for a in range(arms)])
             if self.progress is not None:
                 self.progress.set_postfix_str(label, refresh=False)
                 self.progress.update(1)
-        return {k: np.concatenate([r[k] for r in recs]) for k in recs[0]}
+        return [
+            {k: np.concatenate([r[a][k] for r in recs]) for k in recs[0][a]} for a in range(arms)
+        ]
 
 
 def _default_make_env(name: str, env_cfg: Any) -> Any:
@@ -499,13 +576,17 @@ def evaluate_policy(
             policy.config.run.env_name, eval_env_config(policy.config.env, protocol, cfg)
         )
         sched = protocol.schedule(env.dt)
-        rollout = runner.compile(env, sched.total_steps, protocol.label)
+        # With the ablation both arms run in one rollout that branches at the switch.
+        switch = sched.forward_steps if cfg.zero_memory_at_switch else None
+        rollout = runner.compile(env, sched.total_steps, protocol.label, switch)
         for di, delta in enumerate(deltas):
             t0 = time.perf_counter()
             key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), pi), di)
             label = f"{protocol.name} δ={delta:g}"
-            rec = runner.trials(rollout, key, di, lanes, label=label)
-            cell = cell_from_records(protocol, delta, sched, rec, env.dt)
+            recs = runner.trials(
+                rollout, key, di, lanes, label=label, arms=1 + (switch is not None)
+            )
+            cell = cell_from_records(protocol, delta, sched, recs[0], env.dt)
             rate, lo, hi = cell.rate()
             fell_fwd, fell_bwd = cell.fall_rates()
             line = (
@@ -515,10 +596,7 @@ def evaluate_policy(
                 f"back {fell_bwd:.1f}%, backed past the start {cell.past_start_rate():.1f}%"
             )
             if cfg.zero_memory_at_switch:
-                rec = runner.trials(
-                    rollout, key, di, lanes, sched.forward_steps, label + " memory zeroed"
-                )
-                cell.zeroed = cell_from_records(protocol, delta, sched, rec, env.dt)
+                cell.zeroed = cell_from_records(protocol, delta, sched, recs[1], env.dt)
                 z_rate, _, _ = cell.zeroed.rate()
                 line += (
                     f"; memory zeroed at the switch: success {z_rate:.1f}%, backward RMSE "
@@ -549,7 +627,7 @@ def evaluate_tracking(
         rollout = runner.compile(env, sched.total_steps, f"{protocol.label} on flat lanes")
         key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), pi), 10_000)
         label = f"{protocol.name} flat (tracking)"
-        rec = runner.trials(rollout, key, 0, lanes, label=label)
+        (rec,) = runner.trials(rollout, key, 0, lanes, label=label)
         tr = tracking_from_records(protocol, sched, rec, cfg.tracking_settle_s)
         (fm, fs, _), (bm, bs, _) = tr.forward(), tr.backward()
         (fsh, _, _), (bsh, _, _) = tr.shortfalls()
@@ -569,6 +647,24 @@ def evaluate_tracking(
 def _fmt_rate(cell: Cell) -> str:
     rate, lo, hi = cell.rate()
     return f"{rate:.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def paired_successes(cell: Cell) -> tuple[int, int, float]:
+    """(trials that succeed with the memory only, with it zeroed only, two-sided sign-test p) of a
+    cell with its ablation: the arms share each trial's forward walk, so the discordant trials
+    are what the memory changed."""
+    if cell.zeroed is None:
+        raise ValueError("paired_successes: the cell has no memory-zeroed arm")
+    kept, zeroed = np.asarray(cell.success, bool), np.asarray(cell.zeroed.success, bool)
+    a, b = int(np.sum(kept & ~zeroed)), int(np.sum(zeroed & ~kept))
+    n = a + b
+    tail = sum(math.comb(n, i) for i in range(min(a, b) + 1)) / 2.0**n if n else 0.5
+    return a, b, min(1.0, 2.0 * tail)
+
+
+def _fmt_paired(cell: Cell) -> str:
+    a, b, p = paired_successes(cell)
+    return f"{a} / {b} (p = {p:.2g})"
 
 
 def _fmt_where(cell: Cell) -> str:
@@ -661,6 +757,9 @@ def write_tables(
             paper_table(rows, lambda c: _fmt_rate(c.zeroed)),
             "\nEstimator backward-phase map RMSE with the memory zeroed (m, before any fall):\n",
             paper_table(rows, lambda c: f"{c.zeroed.backward_rmse():.3f}"),
+            "\nPaired: trials that succeed with the memory only / with it zeroed only (both arms "
+            "walk each trial's forward phase once), and the two-sided sign test's p:\n",
+            paper_table(rows, _fmt_paired),
         ]
     if tracking:
         md += [

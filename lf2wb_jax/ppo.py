@@ -32,6 +32,7 @@ from typing import Any, Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 import optax
+from jax.flatten_util import ravel_pytree
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -765,6 +766,40 @@ def minibatch_loss(
     return total, aux
 
 
+def estimator_gradient_split(
+    params: Any,
+    cfg: PPOConfig,
+    nets: Networks,
+    normaliser: nz.NormaliserState,
+    batch: Batch,
+    axis_name: str | None = None,
+) -> dict[str, jax.Array]:
+    """Where the estimator's gradient on one minibatch comes from: its supervised loss
+    (est_coef x L_est) against the rest of the total (the actor's terms reach it through
+    `policy_grad_into_estimator`). Returns [] each: `ppo/est_grad_norm_supervised`,
+    `ppo/est_grad_norm_policy` (global L2 norms over the estimator's parameters, before clipping)
+    and `ppo/est_grad_cosine` between the two; the two gradients add up to the full one.
+    """
+
+    def parts(est_params: Any) -> jax.Array:
+        total, aux = minibatch_loss(
+            {**params, "estimator": est_params}, cfg, nets, normaliser, batch
+        )
+        supervised = cfg.est_coef * aux["loss/estimator"]
+        return jnp.stack([supervised, total - supervised])
+
+    _, pullback = jax.vjp(parts, params["estimator"])  # one forward, two backward passes
+    flat = lambda g: ravel_pytree(_reduce(g, axis_name))[0]
+    supervised = flat(pullback(jnp.array([1.0, 0.0]))[0])
+    policy = flat(pullback(jnp.array([0.0, 1.0]))[0])
+    n_sup, n_pol = jnp.linalg.norm(supervised), jnp.linalg.norm(policy)
+    return {
+        "ppo/est_grad_norm_supervised": n_sup,
+        "ppo/est_grad_norm_policy": n_pol,
+        "ppo/est_grad_cosine": jnp.vdot(supervised, policy) / jnp.maximum(n_sup * n_pol, 1e-30),
+    }
+
+
 def actor_input(est_out: Any, rollout_est: Any, cfg: PPOConfig) -> Any:
     """The estimator outputs (map, base_vel) [Bm, K, ...] the actor and its loss see (`actor_input`).
 
@@ -867,15 +902,11 @@ def _minibatch(tree: Any, slots: jax.Array, num_minibatches: int, time_major: bo
     return jax.tree.map(_take, tree)
 
 
-def optimise_window(
-    cfg: PPOConfig,
-    nets: Networks,
-    state: TrainState,
-    window: Window,
-    last_value: jax.Array,
-    axis_name: str | None = None,
-) -> tuple[TrainState, dict]:
-    """GAE, then epochs x minibatches of PPO on one window; returns the new state and metrics."""
+def window_batch(
+    cfg: PPOConfig, window: Window, last_value: jax.Array, axis_name: str | None = None
+) -> Batch:
+    """A window as one time-major Batch [K, B, ...]: GAE advantages (normalised over all devices'
+    envs if `cfg.normalize_advantages`) and returns; est_start stays in the window."""
     advantages, returns = gae(
         window.reward,
         window.value,
@@ -890,7 +921,7 @@ def optimise_window(
         mean = _reduce(jnp.mean(advantages), axis_name)
         var = _reduce(jnp.mean(jnp.square(advantages - mean)), axis_name)
         advantages = (advantages - mean) / (jnp.sqrt(var) + 1e-8)
-    time_major = Batch(
+    return Batch(
         obs=window.obs,
         reset=window.reset,
         action=window.action,
@@ -903,15 +934,33 @@ def optimise_window(
         est_start=None,
         rollout_est=window.rollout_est,
     )
+
+
+def minibatch_of(
+    time_major: Batch, window: Window, slots: jax.Array, num_minibatches: int
+) -> Batch:
+    """The batch-major minibatch [Bm, K, ...] that `slots` [num_blocks] (a row of
+    `minibatch_slots`) picks, with its envs' window-start estimator states."""
+    batch = _minibatch(time_major, slots, num_minibatches, time_major=True)
+    return batch._replace(est_start=_minibatch(window.est_start, slots, num_minibatches, False))
+
+
+def optimise_window(
+    cfg: PPOConfig,
+    nets: Networks,
+    state: TrainState,
+    window: Window,
+    last_value: jax.Array,
+    axis_name: str | None = None,
+) -> tuple[TrainState, dict]:
+    """GAE, then epochs x minibatches of PPO on one window; returns the new state and metrics."""
+    time_major = window_batch(cfg, window, last_value, axis_name)
     tx = make_optimizer(cfg)
     grad_fn = jax.value_and_grad(minibatch_loss, has_aux=True)
 
     def _sgd_step(carry: tuple, slots: jax.Array) -> tuple[tuple, dict]:
         params, opt_state, lr = carry
-        batch = _minibatch(time_major, slots, cfg.num_minibatches, time_major=True)
-        batch = batch._replace(
-            est_start=_minibatch(window.est_start, slots, cfg.num_minibatches, False)
-        )
+        batch = minibatch_of(time_major, window, slots, cfg.num_minibatches)
         (_, aux), grads = grad_fn(params, cfg, nets, state.normaliser, batch)
         # Local minibatch shares are equal, so the mean of local means is the global mean.
         grads = _reduce(grads, axis_name)
@@ -939,10 +988,17 @@ def optimise_window(
     slots = jax.vmap(lambda k: minibatch_slots(k, num_blocks, cfg.num_minibatches, first))(
         epoch_keys
     ).reshape(-1, num_blocks)  # [epochs x minibatches, blocks]
+    # The balance of the estimator's two teachers, on the first minibatch at the update's
+    # starting parameters (one extra forward and two backward passes of 1 / (epochs x
+    # minibatches) of the data): a policy share far above the supervised one would train the
+    # map head for the actor rather than for the map the paper's recall needs.
+    probe = minibatch_of(time_major, window, slots[0], cfg.num_minibatches)
+    split = estimator_gradient_split(state.params, cfg, nets, state.normaliser, probe, axis_name)
     (params, opt_state, lr), aux = jax.lax.scan(
         _sgd_step, (state.params, state.opt_state, state.learning_rate), slots
     )
     metrics = {k: jnp.mean(v) for k, v in aux.items()}
+    metrics.update(split)
     # How far the rollout's action means reach past the env's clip (see `bounds_loss_coef`).
     beyond = jnp.any(jnp.abs(window.action_mean) > action_bound(cfg), axis=-1)
     metrics["ppo/mean_beyond_bound"] = _reduce(jnp.mean(beyond.astype(jnp.float32)), axis_name)
@@ -965,7 +1021,7 @@ def optimise_window(
     if cfg.normalize_observations:
         normaliser = nz.update_normaliser(normaliser, normaliser_inputs(window.obs), 2, axis_name)
     metrics["ppo/learning_rate"] = lr
-    raw = returns - window.value
+    raw = time_major.ret - window.value
     raw_mean = _reduce(jnp.mean(raw), axis_name)
     metrics["ppo/advantage_std_raw"] = jnp.sqrt(
         _reduce(jnp.mean(jnp.square(raw - raw_mean)), axis_name)

@@ -401,6 +401,14 @@ class GapRecall(NamedTuple):
     true_depth: np.ndarray  # [B] m, NaN in an empty bin
     predicted_depth: np.ndarray  # [B] m
     detected: np.ndarray  # [B] share in [0, 1]
+    # [B] m x cells: per step, the sum over the centre cells of the bin within `near_m` along x
+    # of a gap cell of their column (the gap and its rims) of the height relative to the flat
+    # ground, averaged over the steps; where the estimator blurs a gap whose position it is
+    # unsure of, the depth spreads over the rims but this sum keeps it, where it forgets the gap
+    # the sum goes to 0 (the rims bound what a bias of the flat cells can add)
+    true_mass: np.ndarray | None = None
+    predicted_mass: np.ndarray | None = None
+    steps: int = 0  # steps selected (the weight of the masses when profiles are pooled)
 
 
 def gap_recall_profile(
@@ -412,6 +420,7 @@ def gap_recall_profile(
     clip_m: float = 1.0,
     half_width_m: float = 0.25,
     bin_m: float = 0.1,
+    near_m: float = 0.2,
 ) -> GapRecall:
     """The gap cells' predicted against true depth by body-frame x, over the selected steps.
 
@@ -419,7 +428,8 @@ def gap_recall_profile(
     body-frame (x, y) (m), steps [T] bool. Per step the flat ground is the median of the clipped
     true map over the centre columns (|y| <= half_width_m); a gap cell is one of those more than
     depth_m below it. Depths are relative to that flat ground, the truth clipped to +-clip_m as
-    the estimator's target is. Ahead of the body (x > 0) the camera shows the gaps; behind it
+    the estimator's target is; `true_mass` / `predicted_mass` sum them over the gap cells and
+    their rims within near_m along x (`kept_mass` tells a blurred gap from a forgotten one). Ahead of the body (x > 0) the camera shows the gaps; behind it
     (x < 0) only the memory can, and walking back that is the ground the robot steps onto."""
     truth = np.clip(np.asarray(map_true, np.float64), -clip_m, clip_m)[steps]
     pred = np.asarray(map_pred, np.float64)[steps]
@@ -427,8 +437,9 @@ def gap_recall_profile(
     centre = np.abs(y) <= half_width_m
     edges = np.arange(x.min() - bin_m / 2, x.max() + bin_m, bin_m)
     n_bins = len(edges) - 1
-    count, true_sum, pred_sum, det = (np.zeros(n_bins) for _ in range(4))
-    if truth.shape[0]:
+    count, true_sum, pred_sum, det, true_mass, pred_mass = (np.zeros(n_bins) for _ in range(6))
+    n_steps = truth.shape[0]
+    if n_steps:
         flat = np.median(truth[:, centre], axis=1)[:, None, None]
         gap = (truth < flat - depth_m) & centre[None]
         idx = np.digitize(np.broadcast_to(x, truth.shape)[gap], edges) - 1
@@ -437,12 +448,37 @@ def gap_recall_profile(
         true_sum = np.bincount(idx, rel_t, n_bins)[:n_bins]
         pred_sum = np.bincount(idx, rel_p, n_bins)[:n_bins]
         det = np.bincount(idx, (rel_p < -depth_m).astype(float), n_bins)[:n_bins]
+        # The rims: cells within near_m along x (the map's rows, axis 1) of a gap cell.
+        rows = (
+            int(round(near_m / max(abs(float(x[1, 0] - x[0, 0])), 1e-9))) if x.shape[0] > 1 else 0
+        )
+        pad = np.pad(gap, ((0, 0), (rows, rows), (0, 0)))
+        near = np.any([pad[:, i : i + gap.shape[1]] for i in range(2 * rows + 1)], axis=0)
+        cells = np.digitize(x, edges) - 1  # every cell's bin [H, W]
+        in_bin = (
+            lambda v: (
+                np.bincount(  # noqa: E731
+                    np.broadcast_to(cells, v.shape)[near], v[near], n_bins
+                )[:n_bins]
+                / n_steps
+            )
+        )
+        true_mass, pred_mass = in_bin(truth - flat), in_bin(pred - flat)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = lambda v: np.where(count > 0, v / np.maximum(count, 1), np.nan)  # noqa: E731
         return GapRecall(
             (edges[:-1] + edges[1:]) / 2, count.astype(int), mean(true_sum), mean(pred_sum),
-            mean(det),
+            mean(det), true_mass, pred_mass, n_steps,
         )  # fmt: skip
+
+
+def kept_mass(r: GapRecall, lo: float, hi: float) -> float:
+    """The share of the true depth below the flat ground (summed over the bins with centres in
+    [lo, hi) m of body-frame x) that the prediction holds: 1 where the map keeps the gaps (blurred
+    or not), 0 where it shows flat ground; NaN without true depth there."""
+    sel = (r.x >= lo) & (r.x < hi)
+    true = float(np.sum(r.true_mass[sel])) if r.true_mass is not None else 0.0
+    return float(np.sum(r.predicted_mass[sel])) / true if true < 0 else float("nan")
 
 
 # ----------------------------------------------------------------------------- figure

@@ -4,6 +4,7 @@ in a stand-in env whose outcomes are crafted, so the table's success rates are k
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
 from pathlib import Path
 from types import SimpleNamespace
@@ -300,6 +301,30 @@ def _rmse_with_resets(policy, env, level: int, lanes: np.ndarray, steps: int, re
     return np.asarray(rmse).T
 
 
+def test_paired_successes_count_the_discordant_trials_with_a_sign_test():
+    cell = lambda kept, zeroed: SimpleNamespace(  # noqa: E731
+        success=np.array(kept), zeroed=SimpleNamespace(success=np.array(zeroed))
+    )
+    t, f = True, False
+    assert E.paired_successes(cell([t, t, t, f, f], [f, f, t, f, t])) == (2, 1, 1.0)
+    # 1 of 10 discordant trials the other way: p = 2 (C(10,0) + C(10,1)) / 2^10
+    a, b, p = E.paired_successes(cell([t] * 9 + [f], [f] * 9 + [t]))
+    assert (a, b) == (9, 1) and p == pytest.approx(2 * 11 / 1024)
+    assert E.paired_successes(cell([t, f], [t, f]))[2] == 1.0  # nothing discordant
+    with pytest.raises(ValueError, match="no memory-zeroed arm"):
+        E.paired_successes(SimpleNamespace(success=np.array([t]), zeroed=None))
+
+
+def test_the_plan_counts_the_ablation_as_one_more_backward_phase():
+    cfg = _cfg(protocols=("P1", "P3"), durations=(), trials=4, zero_memory_at_switch=True)
+    p1, p3 = 500 + 500, 1000 + 1000  # steps of P1 (10 s -> 10 s) and P3 (20 s -> 20 s)
+    assert cfg.planned_env_steps() == 4 * (2 * (p1 + p3) + 2 * (500 + 1000))
+    assert cfg.planned_batches() == 2 * 2 * 1  # protocols x deltas x batches of 4
+    tracked = dataclasses.replace(cfg, zero_memory_at_switch=False, tracking=True)
+    assert tracked.planned_env_steps() == 4 * 3 * (p1 + p3)
+    assert tracked.planned_batches() == 2 * 3
+
+
 @pytest.mark.parametrize("kind", BACKBONES)
 def test_zero_memory_at_switch_equals_a_reset_at_the_switch(kind):
     policy = _policy(kind)
@@ -320,6 +345,11 @@ def test_zero_memory_at_switch_equals_a_reset_at_the_switch(kind):
     lanes = np.arange(2) % cfg.lanes_per_delta
     ref = _rmse_with_resets(policy, envs[0], 0, lanes, 20, reset_at=n_f)
     np.testing.assert_allclose(zeroed, ref, rtol=1e-5, atol=1e-6)
+    # Both arms come from one paired rollout; the kept arm is the plain, never-reset trial.
+    kept = _rmse_with_resets(policy, envs[0], 0, lanes, 20, reset_at=-1)
+    np.testing.assert_allclose(normal, kept, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="switch step 20"):
+        E.make_paired_rollout(envs[0], policy, 20, 20)
     assert cell.zeroed.backward_rmse() == pytest.approx(P.pooled_rmse(ref[:, n_f:]), rel=1e-5)
     np.testing.assert_array_equal(
         cell.zeroed.success, cell.success
@@ -418,11 +448,13 @@ def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(
     assert out.rstrip().endswith(str(run / "eval" / "eval_config.json"))
     for p in paths.values():
         assert f"  {p}\n" in out and p.stat().st_size > 0
-    # A progress bar over the 2 + 2 + 2 batches (cells, the ablation, tracking) with an ETA.
-    assert "6/6" in err and "batch" in err and "<" in err
+    # A progress bar over the 2 + 2 batches (the cell with its ablation in the same paired
+    # rollout, tracking) with an ETA.
+    assert "4/4" in err and "batch" in err and "<" in err
     md = paths["markdown"].read_text()
     assert md.startswith("# Policy evaluation: deltanet (run)\n")
     assert "(evaluation)" not in md and "## Memory zeroed at the forward->backward switch" in md
+    assert "Paired: trials that succeed with the memory only" in md
     assert "| deltanet (run) | P1 (F0.2s->B0.2s) | 3 | 0 | 0.100 ± 0.000 | 0.200 ± 0.000 |" in md
     row = next(csv.DictReader(paths["csv"].open()))
     assert row["zeroed_successes"] == "1" and float(row["zeroed_backward_rmse_m"]) > 0

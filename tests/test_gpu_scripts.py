@@ -30,13 +30,17 @@ def test_script_parses(script):
 
 def _compare(tmp_path: Path, arms: str, **extra: str) -> subprocess.CompletedProcess:
     """`gpu_train.sh compare` with a `python3` on PATH that only records that it was called."""
+    return _gpu_train(tmp_path, ["compare", "0.1"], ARMS=arms, **extra)
+
+
+def _gpu_train(tmp_path: Path, args: list[str], **extra: str) -> subprocess.CompletedProcess:
+    """`gpu_train.sh ARGS` with a `python3` on PATH that only records that it was called."""
     stub = tmp_path / "bin"
     stub.mkdir(exist_ok=True)
     (stub / "python3").write_text(f'#!/bin/sh\necho "$@" >> {tmp_path / "python3_calls"}\n')
     (stub / "python3").chmod(0o755)
     env = dict(
         os.environ,
-        ARMS=arms,
         PRESET="tiny",
         OUT=str(tmp_path / "out"),
         RUNS=str(tmp_path / "r"),
@@ -46,7 +50,7 @@ def _compare(tmp_path: Path, arms: str, **extra: str) -> subprocess.CompletedPro
     )
     env.update(extra)
     return subprocess.run(
-        ["bash", "benchmarks/gpu_train.sh", "compare", "0.1"],
+        ["bash", "benchmarks/gpu_train.sh", *args],
         cwd=REPO,
         env=env,
         capture_output=True,
@@ -82,6 +86,26 @@ def test_compare_passes_an_arms_items_as_separate_arguments(tmp_path):
     assert len(trains) == 1, calls
     assert " --env.control.default-pose-hind 0 -0.75 1.3 --seed=3 " in f" {trains[0]} ", trains
     assert f"--run-dir {tmp_path / 'r' / 'hind'}" in trains[0]
+
+
+def test_continue_from_an_arm_resumes_that_arm_as_the_run(tmp_path):
+    """FROM=NAME makes a compare arm of this machine the run `continue` resumes; a missing arm,
+    or FROM with `start`, stops before anything runs."""
+    for args in (["continue", "0.1"], ["start", "0.1"]):
+        out = _gpu_train(tmp_path, args, FROM="sharp")
+        assert out.returncode == 2 and "FROM=sharp" in out.stderr, out.stderr
+    assert not (tmp_path / "python3_calls").exists()
+    arm = tmp_path / "r" / "sharp"
+    (arm / "checkpoints" / "22").mkdir(parents=True)
+    (arm / "compact" / "22").mkdir(parents=True)
+    (arm / "config.json").write_text("{}")
+    (tmp_path / "r" / "deltanet").mkdir()
+    (tmp_path / "r" / "deltanet" / "stale").write_text("")  # the run it replaces
+    _gpu_train(tmp_path, ["continue", "0.1"], FROM="sharp")
+    run = tmp_path / "r" / "deltanet"
+    assert (run / "checkpoints" / "22").is_dir() and not (run / "stale").exists()
+    trains = [c for c in (tmp_path / "python3_calls").read_text().splitlines() if "train.py" in c]
+    assert len(trains) == 1 and f"--run-dir {run} " in trains[0] and "--resume" in trains[0]
 
 
 def test_the_compilation_cache_goes_to_out_and_comes_back_from_a_carried_archive(tmp_path):

@@ -498,6 +498,38 @@ def test_rollout_actor_input_passes_the_policy_gradient_to_the_estimator(two_win
     )
 
 
+def test_estimator_gradient_split_adds_up_to_the_full_gradient(two_windows, replay):
+    """The split's two norms and cosine against gradients taken apart with jax.grad: the
+    supervised part is est_coef x grad L_est, the policy part the rest of the total's; with
+    `policy_grad_into_estimator` off the policy part is exactly zero."""
+    import dataclasses
+
+    cfg, nets, _, state1, _, _ = two_windows
+    batch, _, _ = replay
+    for run in (cfg, dataclasses.replace(cfg, policy_grad_into_estimator=False)):
+        split = jax.jit(
+            lambda p, run=run: ppo.estimator_gradient_split(p, run, nets, state1.normaliser, batch)
+        )(state1.params)
+        loss = lambda p, run=run: ppo.minibatch_loss(p, run, nets, state1.normaliser, batch)
+        total = jax.jit(jax.grad(lambda p, f=loss: f(p)[0]))(state1.params)
+        own = jax.jit(jax.grad(lambda p, f=loss: f(p)[1]["loss/estimator"]))(state1.params)
+        full = ravel_pytree(total["estimator"])[0]
+        sup = run.est_coef * np.asarray(ravel_pytree(own["estimator"])[0], np.float64)
+        pol = np.asarray(full, np.float64) - sup
+        assert float(split["ppo/est_grad_norm_supervised"]) == pytest.approx(
+            np.linalg.norm(sup), rel=1e-4
+        )
+        if run.policy_grad_into_estimator:
+            assert np.linalg.norm(pol) > 1e-3 * np.linalg.norm(sup)  # the check is not vacuous
+            assert float(split["ppo/est_grad_norm_policy"]) == pytest.approx(
+                np.linalg.norm(pol), rel=1e-3
+            )
+            cosine = pol @ sup / (np.linalg.norm(pol) * np.linalg.norm(sup))
+            assert float(split["ppo/est_grad_cosine"]) == pytest.approx(cosine, abs=1e-3)
+        else:
+            assert float(split["ppo/est_grad_norm_policy"]) == 0.0
+
+
 def test_bounds_loss_in_the_update_and_the_saturation_metrics(two_windows):
     """The rollout's saturation metrics against the window's stored means; a bounds loss with a
     weight pulls the actor's means towards the bound during the update, none leaves them."""
@@ -517,6 +549,9 @@ def test_bounds_loss_in_the_update_and_the_saturation_metrics(two_windows):
         assert float(metrics["ppo/mean_beyond_bound"]) == pytest.approx(beyond, abs=1e-6)
         assert float(metrics["ppo/action_mean_absmax"]) == pytest.approx(np.abs(means).max())
         losses[coef] = float(metrics["loss/bounds"])  # mean over the update's minibatch steps
+        # The update logs the estimator's gradient split (tested on its own above).
+        assert float(metrics["ppo/est_grad_norm_supervised"]) > 0.0
+        assert float(metrics["ppo/est_grad_norm_policy"]) > 0.0
     assert 0.0 < losses[30.0] < 0.9 * losses[0.0]
 
 

@@ -220,6 +220,19 @@ def test_gap_recall_profile_of_a_crafted_map():
     assert np.isnan(r.true_depth[2]) and np.isnan(r.detected[1])
     empty = P.gap_recall_profile(truth, pred, offsets, np.zeros(3, bool))
     assert empty.count.sum() == 0 and np.isnan(empty.predicted_depth).all()
+    # The depth mass: per selected step, 3 centre cells x their depth, over the 2 steps.
+    assert r.steps == 2
+    np.testing.assert_allclose(r.true_mass, [-1.005, 0, 0, 0, -1.005], atol=1e-9)
+    np.testing.assert_allclose(r.predicted_mass, [-0.15, 0, 0, 0, -0.855], atol=1e-9)
+    assert P.kept_mass(r, 0.15, 0.3) == pytest.approx(0.855 / 1.005)
+    assert P.kept_mass(r, -0.3, -0.15) == pytest.approx(0.15 / 1.005)
+    assert np.isnan(P.kept_mass(r, -0.05, 0.05))  # no true depth there
+    # Blurred, not forgotten: the gap behind spread over three rows at a third of its depth is
+    # seen as a gap nowhere, yet the region keeps all of its depth.
+    blur = pred.copy()
+    blur[1, :3, :] = flat - 0.67 / 3
+    b = P.gap_recall_profile(truth, blur, offsets, steps)
+    assert b.detected[0] == 0.0 and P.kept_mass(b, -0.3, 0.05) == pytest.approx(1.0)
 
 
 def test_recall_profiles_pool_like_one_profile_of_all_steps():
@@ -238,7 +251,9 @@ def test_recall_profiles_pool_like_one_profile_of_all_steps():
     both = P.gap_recall_profile(truth, pred, offsets, steps)
     pooled = pool([P.gap_recall_profile(truth, pred, offsets, s) for s in (first, second)])
     np.testing.assert_array_equal(pooled.count, both.count)
-    for field in ("true_depth", "predicted_depth", "detected"):
+    for field in ("true_depth", "predicted_depth", "detected", "true_mass", "predicted_mass"):
         np.testing.assert_allclose(getattr(pooled, field), getattr(both, field), atol=1e-12)
+    assert pooled.steps == both.steps == steps.sum()
     text = table(both, both, "### t")
-    assert text.count("\n| ") == 1 + int((both.count >= 30).sum())  # header + rows
+    # header + rows, then the kept-mass table: header + 3 regions
+    assert text.count("\n| ") == 1 + int((both.count >= 30).sum()) + 1 + 3
