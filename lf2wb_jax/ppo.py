@@ -134,6 +134,9 @@ class PPOConfig:
     # error while the policy only needs to know "deep"; legged_gym clips its height samples too.
     map_target_clip: float = 1.0
     policy_grad_into_estimator: bool = True  # PPO gradients also shape the estimator
+    # Log the estimator's gradient split (`estimator_gradient_split`) on each update's first
+    # minibatch: one forward and two backward passes more, and more to compile.
+    log_gradient_split: bool = True
     normalize_observations: bool = True
     obs_clip: float = 5.0
     # Depth is most of a window's memory (48x64 per step): float16 halves it; the rollout feeds
@@ -992,8 +995,12 @@ def optimise_window(
     # starting parameters (one extra forward and two backward passes of 1 / (epochs x
     # minibatches) of the data): a policy share far above the supervised one would train the
     # map head for the actor rather than for the map the paper's recall needs.
-    probe = minibatch_of(time_major, window, slots[0], cfg.num_minibatches)
-    split = estimator_gradient_split(state.params, cfg, nets, state.normaliser, probe, axis_name)
+    split = {}
+    if cfg.log_gradient_split:
+        probe = minibatch_of(time_major, window, slots[0], cfg.num_minibatches)
+        split = estimator_gradient_split(
+            state.params, cfg, nets, state.normaliser, probe, axis_name
+        )
     (params, opt_state, lr), aux = jax.lax.scan(
         _sgd_step, (state.params, state.opt_state, state.learning_rate), slots
     )

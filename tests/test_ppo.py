@@ -541,7 +541,10 @@ def test_bounds_loss_in_the_update_and_the_saturation_metrics(two_windows):
     last_value = jnp.zeros(w2.reward.shape[1])
     losses = {}
     for coef in (0.0, 30.0):
-        run = dataclasses.replace(cfg, action_bound=bound, bounds_loss_coef=coef)
+        # The second update also logs the gradient split; the first shows it can be off.
+        run = dataclasses.replace(
+            cfg, action_bound=bound, bounds_loss_coef=coef, log_gradient_split=coef > 0
+        )
         _, metrics = jax.jit(
             lambda s, w, run=run: ppo.optimise_window(run, nets, s, w, last_value)
         )(state1, w2)
@@ -549,9 +552,11 @@ def test_bounds_loss_in_the_update_and_the_saturation_metrics(two_windows):
         assert float(metrics["ppo/mean_beyond_bound"]) == pytest.approx(beyond, abs=1e-6)
         assert float(metrics["ppo/action_mean_absmax"]) == pytest.approx(np.abs(means).max())
         losses[coef] = float(metrics["loss/bounds"])  # mean over the update's minibatch steps
-        # The update logs the estimator's gradient split (tested on its own above).
-        assert float(metrics["ppo/est_grad_norm_supervised"]) > 0.0
-        assert float(metrics["ppo/est_grad_norm_policy"]) > 0.0
+        # The update logs the estimator's gradient split (tested on its own above) when asked.
+        assert ("ppo/est_grad_norm_supervised" in metrics) == run.log_gradient_split
+        if run.log_gradient_split:
+            assert float(metrics["ppo/est_grad_norm_supervised"]) > 0.0
+            assert float(metrics["ppo/est_grad_norm_policy"]) > 0.0
     assert 0.0 < losses[30.0] < 0.9 * losses[0.0]
 
 
