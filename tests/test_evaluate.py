@@ -250,9 +250,14 @@ def test_default_trials_bound_every_interval_to_five_points():
     "set LF2WB_EVAL_REAL_ENV=1 to run it",
 )
 def test_evaluate_real_tiny_env(tiny_run_dir):
-    _, cells = E.evaluate_run(tiny_run_dir, _cfg(trials=2, lanes_per_delta=2, batch=2), log=print)
+    cfg = _cfg(trials=2, lanes_per_delta=2, batch=2, zero_memory_at_switch=True)
+    _, cells = E.evaluate_run(tiny_run_dir, cfg, log=print)
     assert len(cells) == 2 and all(c.n == 2 for c in cells)
     assert all(np.isfinite(c.rmse[:, 0]).all() for c in cells)
+    for c in cells:  # the paired rollout copies the real env's state at the switch
+        n_f = c.forward_steps
+        np.testing.assert_array_equal(c.zeroed.rmse[:, :n_f], c.rmse[:, :n_f])
+        np.testing.assert_array_equal(c.zeroed.fell_forward, c.fell_forward)
 
 
 # ----------------------------------------------------------------------------------------------
