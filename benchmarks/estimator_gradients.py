@@ -12,7 +12,8 @@ and the part from the rest of the total (the actor's terms, which reach it throu
 `policy_grad_into_estimator`; `ppo.estimator_gradient_split`). Nothing is updated. Prints per
 window the two norms, their ratio and cosine, and the map error by region, which the trainer also
 logs every iteration (`ppo/est_grad_norm_*`, first minibatch only). The first window starts at the
-episodes' start (forward phase only); a 20 s episode's backward phase begins in the second.
+episodes' start (forward phase only: its backward-phase error is n/a); a 20 s episode's backward
+phase begins in the second.
 """
 
 from __future__ import annotations
@@ -37,7 +38,9 @@ REGION_KEYS = ("loss/map_mse_front", "loss/map_mse_rear", "loss/map_mse_rear_bac
 def _parse(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("run_dir", type=Path, help="training run directory (or pretrained/deltanet)")
-    p.add_argument("--num-envs", type=int, default=24, help="envs rolled out (a multiple of 6)")
+    p.add_argument(
+        "--num-envs", type=int, default=24, help="envs rolled out (terrain types cycle every 6)"
+    )
     p.add_argument("--minibatches", type=int, default=2, help="minibatches each window is split in")
     p.add_argument("--windows", type=int, default=3, help="consecutive windows (K steps each)")
     p.add_argument("--seed", type=int, default=0)
@@ -48,6 +51,13 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     if args.windows < 1:
         p.error(f"--windows must be >= 1, got {args.windows}")
     return args
+
+
+def _mse(per_minibatch: np.ndarray) -> str:
+    """A region's map MSE, mean over the minibatches that have any of its cells: `map_region_mse`
+    gives exactly 0 to a minibatch without a backward-phase step, which is not a perfect map."""
+    seen = per_minibatch[per_minibatch > 0]
+    return f"{seen.mean():.4f}" if seen.size else "n/a"
 
 
 def _lanes(run_dir: Path, n: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -128,7 +138,7 @@ def main(argv: list[str] | None = None) -> None:
         lines.append(
             f"| {w + 1} | {w * k}-{(w + 1) * k} | {sup.mean():.3g} | {pol.mean():.3g} | "
             f"{np.mean(pol / sup):.2f} | {out[SPLIT_KEYS[2]].mean():+.3f} | "
-            + " | ".join(f"{out[key].mean():.4f}" for key in REGION_KEYS)
+            + " | ".join(_mse(out[key]) for key in REGION_KEYS)
             + " |"
         )
         print(lines[-1], flush=True)

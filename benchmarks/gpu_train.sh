@@ -132,9 +132,10 @@ case $mode in
     minutes=${1:?minutes}
     shift
     if [ -n "${FROM:-}" ]; then  # continue a compare arm: it becomes the run start/continue use
-      if [ "$mode" != continue ] || [ ! -d "$RUNS/$FROM/checkpoints" ]; then
-        echo "FROM=$FROM: only 'continue' takes it, and $RUNS/$FROM/checkpoints must exist" \
-          "(an arm of a compare on this machine)" >&2
+      if [ "$mode" != continue ] || [[ ! $FROM =~ ^[A-Za-z0-9_]+$ ]] || [ "$FROM" = deltanet ] \
+        || ! ls "$RUNS/$FROM/checkpoints" 2>/dev/null | grep -qE '^[0-9]+$'; then
+        echo "FROM=$FROM: only 'continue' takes it, naming a compare arm of this machine (not" \
+          "'deltanet') with a saved step in $RUNS/$FROM/checkpoints/" >&2
         exit 2
       fi
       rm -rf "${RUNS:?}/deltanet" && cp -r "$RUNS/$FROM" "$RUNS/deltanet"

@@ -474,8 +474,9 @@ class _Runner:
             jnp.zeros((b,), jnp.int32),
             jnp.int32(-1),
         )
+        paired = "" if switch is None else f", twice that from the switch at step {switch}"
         self.log(
-            f"  compiling the rollout of {what} ({steps} steps x {b} trials), about "
+            f"  compiling the rollout of {what} ({steps} steps x {b} trials{paired}), about "
             f"{self.compile_guess:.0f} s on first run (seconds once cached)"
         )
         t0 = time.perf_counter()
@@ -516,6 +517,9 @@ class _Runner:
                 jnp.int32(zero_at),
             )
             out = jax.tree.map(np.asarray, out)
+            rows = jax.tree.leaves(out)[0].shape[0]
+            if rows != arms * b:
+                raise ValueError(f"the rollout gave {rows} rows for {arms} arm(s) x {b} trials")
             recs.append([{k: v[a * b : a * b + m] for k, v in out.items()} for a in range(arms)])
             if self.progress is not None:
                 self.progress.set_postfix_str(label, refresh=False)
@@ -658,7 +662,8 @@ def paired_successes(cell: Cell) -> tuple[int, int, float]:
     kept, zeroed = np.asarray(cell.success, bool), np.asarray(cell.zeroed.success, bool)
     a, b = int(np.sum(kept & ~zeroed)), int(np.sum(zeroed & ~kept))
     n = a + b
-    tail = sum(math.comb(n, i) for i in range(min(a, b) + 1)) / 2.0**n if n else 0.5
+    # Integer numerator and denominator: exact, and no float overflow for n > 1023.
+    tail = sum(math.comb(n, i) for i in range(min(a, b) + 1)) / 2**n if n else 0.5
     return a, b, min(1.0, 2.0 * tail)
 
 

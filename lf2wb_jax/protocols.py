@@ -449,9 +449,8 @@ def gap_recall_profile(
         pred_sum = np.bincount(idx, rel_p, n_bins)[:n_bins]
         det = np.bincount(idx, (rel_p < -depth_m).astype(float), n_bins)[:n_bins]
         # The rims: cells within near_m along x (the map's rows, axis 1) of a gap cell.
-        rows = (
-            int(round(near_m / max(abs(float(x[1, 0] - x[0, 0])), 1e-9))) if x.shape[0] > 1 else 0
-        )
+        dx = abs(float(x[1, 0] - x[0, 0])) if x.shape[0] > 1 else math.inf
+        rows = int(math.floor(near_m / dx + 1e-9))  # whole rows within near_m
         pad = np.pad(gap, ((0, 0), (rows, rows), (0, 0)))
         near = np.any([pad[:, i : i + gap.shape[1]] for i in range(2 * rows + 1)], axis=0)
         cells = np.digitize(x, edges) - 1  # every cell's bin [H, W]

@@ -251,13 +251,37 @@ def test_default_trials_bound_every_interval_to_five_points():
 )
 def test_evaluate_real_tiny_env(tiny_run_dir):
     cfg = _cfg(trials=2, lanes_per_delta=2, batch=2, zero_memory_at_switch=True)
-    _, cells = E.evaluate_run(tiny_run_dir, cfg, log=print)
+    policy, cells = E.evaluate_run(tiny_run_dir, cfg, log=print)
     assert len(cells) == 2 and all(c.n == 2 for c in cells)
     assert all(np.isfinite(c.rmse[:, 0]).all() for c in cells)
-    for c in cells:  # the paired rollout copies the real env's state at the switch
-        n_f = c.forward_steps
-        np.testing.assert_array_equal(c.zeroed.rmse[:, :n_f], c.rmse[:, :n_f])
-        np.testing.assert_array_equal(c.zeroed.fell_forward, c.fell_forward)
+    # The paired rollout on the real env (its state copied at the switch) against two plain
+    # rollouts, never reset and reset at the switch: equal on a CPU, where MJX is deterministic
+    # (on a GPU the reruns drift: why the ablation is paired).
+    protocol = cfg.protocol_list()[0]
+    env = E.registry.make(
+        policy.config.run.env_name, config=E.eval_env_config(policy.config.env, protocol, cfg)
+    )
+    sched = protocol.schedule(env.dt)
+    args = (
+        policy.params,
+        policy.normaliser,
+        jax.random.split(jax.random.PRNGKey(3), 2),
+        jnp.zeros(2, jnp.int32),
+        jnp.arange(2, dtype=jnp.int32),
+    )
+    paired = E.make_paired_rollout(env, policy, sched.total_steps, sched.forward_steps)
+    both = paired(*args, jnp.int32(-1))
+    plain = E.make_rollout(env, policy, sched.total_steps)
+    for arm, zero_at in enumerate((-1, sched.forward_steps)):
+        ref = plain(*args, jnp.int32(zero_at))
+        for name in ("alive", "phase"):
+            np.testing.assert_array_equal(both[name][2 * arm : 2 * arm + 2], ref[name], name)
+        for name in ("x", "rmse"):  # two compiled programs: equal up to float rounding
+            np.testing.assert_allclose(
+                both[name][2 * arm : 2 * arm + 2], ref[name], rtol=1e-5, atol=1e-6, err_msg=name
+            )
+    n_f = sched.forward_steps
+    assert np.abs(both["rmse"][2:, n_f:] - both["rmse"][:2, n_f:]).max() > 0  # arms differ after
 
 
 # ----------------------------------------------------------------------------------------------

@@ -91,15 +91,21 @@ def test_compare_passes_an_arms_items_as_separate_arguments(tmp_path):
 def test_continue_from_an_arm_resumes_that_arm_as_the_run(tmp_path):
     """FROM=NAME makes a compare arm of this machine the run `continue` resumes; a missing arm,
     or FROM with `start`, stops before anything runs."""
-    for args in (["continue", "0.1"], ["start", "0.1"]):
-        out = _gpu_train(tmp_path, args, FROM="sharp")
-        assert out.returncode == 2 and "FROM=sharp" in out.stderr, out.stderr
-    assert not (tmp_path / "python3_calls").exists()
     arm = tmp_path / "r" / "sharp"
+    (arm / "checkpoints").mkdir(parents=True)  # an arm that crashed before its first save
+    (tmp_path / "r" / "deltanet" / "checkpoints" / "5").mkdir(parents=True)
+    for args, name in [
+        (["continue", "0.1"], "sharp"),
+        (["start", "0.1"], "sharp"),
+        (["continue", "0.1"], "deltanet"),  # would delete itself
+        (["continue", "0.1"], "../r/sharp"),
+    ]:
+        out = _gpu_train(tmp_path, args, FROM=name)
+        assert out.returncode == 2 and f"FROM={name}" in out.stderr, out.stderr
+    assert not (tmp_path / "python3_calls").exists()
     (arm / "checkpoints" / "22").mkdir(parents=True)
     (arm / "compact" / "22").mkdir(parents=True)
     (arm / "config.json").write_text("{}")
-    (tmp_path / "r" / "deltanet").mkdir()
     (tmp_path / "r" / "deltanet" / "stale").write_text("")  # the run it replaces
     _gpu_train(tmp_path, ["continue", "0.1"], FROM="sharp")
     run = tmp_path / "r" / "deltanet"

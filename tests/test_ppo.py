@@ -530,6 +530,27 @@ def test_estimator_gradient_split_adds_up_to_the_full_gradient(two_windows, repl
             assert float(split["ppo/est_grad_norm_policy"]) == 0.0
 
 
+def test_logging_the_gradient_split_leaves_the_update_unchanged(two_windows):
+    """`log_gradient_split` is a resumable field (checkpoint.RESUMABLE_FIELDS): with it on or off
+    the update's parameters and optimiser state are the same."""
+    import dataclasses
+
+    cfg, nets, _, state1, _, w2 = two_windows
+    last_value = jnp.zeros(w2.reward.shape[1])
+    out = {}
+    for flag in (False, True):
+        run = dataclasses.replace(cfg, log_gradient_split=flag)
+        out[flag] = jax.jit(lambda s, w, run=run: ppo.optimise_window(run, nets, s, w, last_value))(
+            state1, w2
+        )
+    (off, m_off), (on, m_on) = out[False], out[True]
+    np.testing.assert_allclose(ravel_pytree(on.params)[0], ravel_pytree(off.params)[0], rtol=1e-6)
+    np.testing.assert_allclose(
+        ravel_pytree(on.opt_state)[0], ravel_pytree(off.opt_state)[0], rtol=1e-6, atol=1e-12
+    )
+    assert "ppo/est_grad_cosine" in m_on and "ppo/est_grad_cosine" not in m_off
+
+
 def test_bounds_loss_in_the_update_and_the_saturation_metrics(two_windows):
     """The rollout's saturation metrics against the window's stored means; a bounds loss with a
     weight pulls the actor's means towards the bound during the update, none leaves them."""
