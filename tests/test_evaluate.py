@@ -472,7 +472,10 @@ def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(
     out, err = capsys.readouterr()
     # Where it writes comes first, before any compile; then what it compiles; the paths at the end.
     where = out.index(f"results of {run} go to {run / 'eval'}/")
-    assert where < out.index("compiling the rollout of P1 (F0.2s->B0.2s) (20 steps x 2 trials)")
+    assert where < out.index(
+        "compiling the rollout of P1 (F0.2s->B0.2s) (20 steps x 2 trials, twice that from the "
+        "switch at step 10)"
+    )
     assert out.index("compiled in") < out.index("evaluate: wrote")
     assert out.rstrip().endswith(str(run / "eval" / "eval_config.json"))
     for p in paths.values():
