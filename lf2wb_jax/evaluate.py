@@ -76,7 +76,7 @@ class EvalConfig:
     seed: int = EVAL_SEED
     # Also run every cell with the estimator state zeroed at the forward->backward switch (the
     # memory ablation): the same trials, branched at the switch from the same forward walk
-    # (`make_paired_rollout`), reported beside the normal run.
+    # (`make_rollout`'s `paired_at`), reported beside the normal run.
     zero_memory_at_switch: bool = False
     # Also run `trials` trials of each protocol on flat lanes and report velocity tracking.
     tracking: bool = False
@@ -184,14 +184,31 @@ def _reset_trials(env: Any, pol: Any, keys: jax.Array, levels: jax.Array, types:
     return (reset(keys, levels, types), fresh, jnp.ones((keys.shape[0],), bool)), fresh
 
 
-def make_rollout(env: Any, policy: Any, num_steps: int) -> Callable[..., dict[str, jax.Array]]:
+def _batch_major(tree: Any) -> Any:
+    """Scan records [T, N, ...] as [N, T, ...]."""
+    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), tree)
+
+
+def make_rollout(
+    env: Any, policy: Any, num_steps: int, paired_at: int | None = None
+) -> Callable[..., dict[str, jax.Array]]:
     """Jitted (params, normaliser, keys [N], levels [N], types [N], zero_at []) -> per-step
     records [N, T].
 
     No auto-reset: after a termination the trial is over (later steps are masked by `alive`).
     At step `zero_at` (int32; -1: never) the estimator state is replaced by its initial state
     before the step is acted on: the memory ablation, for any backbone.
+
+    With `paired_at` (a static step) the records are [2N, T] and `zero_at` is ignored: rows
+    0..N-1 keep the memory, rows N..2N-1 are the same trials with the estimator state zeroed at
+    step `paired_at`. Both arms share one forward walk: the steps before it run once and the
+    state there is copied, so the ablation is paired on the same walk. Rerunning the trial with
+    `zero_at` instead is paired only where the simulation is deterministic: on a GPU (H200,
+    session 26) the two forward walks drifted apart (median 0.14 m at the switch, some trials
+    falling in one arm only), which made the arms two samples, not one walk.
     """
+    if paired_at is not None and not 0 < paired_at < num_steps:
+        raise ValueError(f"switch step {paired_at} must be inside the rollout's 1..{num_steps - 1}")
 
     def run(
         params: Any,
@@ -203,59 +220,28 @@ def make_rollout(env: Any, policy: Any, num_steps: int) -> Callable[..., dict[st
     ) -> dict[str, jax.Array]:
         pol = dataclasses.replace(policy, params=params, normaliser=normaliser)
         init, fresh = _reset_trials(env, pol, keys, levels, types)
-        body = _trial_step(env, pol, fresh, zero_at)
-        _, recs = jax.lax.scan(body, init, jnp.arange(num_steps))
-        return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), recs)
-
-    return jax.jit(run)
-
-
-def make_paired_rollout(
-    env: Any, policy: Any, num_steps: int, switch: int
-) -> Callable[..., dict[str, jax.Array]]:
-    """Jitted (params, normaliser, keys [N], levels [N], types [N], zero_at []) -> records
-    [2N, T]: rows 0..N-1 keep the memory, rows N..2N-1 are the same trials with the estimator
-    state zeroed at step `switch` (static). `zero_at` is ignored (the signature is
-    `make_rollout`'s).
-
-    Both arms share one forward walk: the steps before `switch` run once and the state at the
-    switch is copied, so the ablation is paired on the same walk. Rerunning the trial with
-    `make_rollout`'s `zero_at` instead is paired only where the simulation is deterministic: on a
-    GPU (H200, session 26) the two forward walks drifted apart (median 0.14 m at the switch, some
-    trials falling in one arm only), which made the arms two samples, not one walk.
-    """
-    if not 0 < switch < num_steps:
-        raise ValueError(f"switch step {switch} must be inside the rollout's 1..{num_steps - 1}")
-
-    def run(
-        params: Any,
-        normaliser: Any,
-        keys: jax.Array,
-        levels: jax.Array,
-        types: jax.Array,
-        zero_at: jax.Array,
-    ) -> dict[str, jax.Array]:
-        del zero_at
-        pol = dataclasses.replace(policy, params=params, normaliser=normaliser)
-        init, fresh = _reset_trials(env, pol, keys, levels, types)
+        if paired_at is None:
+            _, recs = jax.lax.scan(
+                _trial_step(env, pol, fresh, zero_at), init, jnp.arange(num_steps)
+            )
+            return _batch_major(recs)
         never = jnp.int32(-1)
-        carry, forward = jax.lax.scan(_trial_step(env, pol, fresh, never), init, jnp.arange(switch))
+        carry, forward = jax.lax.scan(
+            _trial_step(env, pol, fresh, never), init, jnp.arange(paired_at)
+        )
+        both = lambda a, b: jnp.concatenate([a, b], axis=0)  # noqa: E731
+        twice = lambda tree: jax.tree.map(lambda x: both(x, x), tree)  # noqa: E731
         state, est_state, alive = carry
-        both = lambda a, b: jnp.concatenate([a, b], axis=0)
-        arms = (
-            jax.tree.map(lambda x: both(x, x), state),
-            jax.tree.map(both, est_state, fresh),  # the second copy forgets the forward walk
-            both(alive, alive),
-        )
-        fresh2 = jax.tree.map(both, fresh, fresh)
+        # The second copy forgets the forward walk.
+        arms = (twice(state), jax.tree.map(both, est_state, fresh), twice(alive))
         _, backward = jax.lax.scan(
-            _trial_step(env, pol, fresh2, never), arms, jnp.arange(switch, num_steps)
+            _trial_step(env, pol, twice(fresh), never), arms, jnp.arange(paired_at, num_steps)
         )
-        forward = jax.tree.map(
-            lambda x: both(x, x), jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), forward)
+        return jax.tree.map(
+            lambda f, b: jnp.concatenate([f, b], axis=1),
+            twice(_batch_major(forward)),
+            _batch_major(backward),
         )
-        backward = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), backward)
-        return jax.tree.map(lambda f, b: jnp.concatenate([f, b], axis=1), forward, backward)
 
     return jax.jit(run)
 
@@ -480,11 +466,7 @@ class _Runner:
             f"{self.compile_guess:.0f} s on first run (seconds once cached)"
         )
         t0 = time.perf_counter()
-        if switch is None:
-            rollout = make_rollout(env, pol, steps)
-        else:
-            rollout = make_paired_rollout(env, pol, steps, switch)
-        compiled = rollout.lower(*args).compile()
+        compiled = make_rollout(env, pol, steps, switch).lower(*args).compile()
         self.compile_guess = max(time.perf_counter() - t0, 1.0)
         self.log(f"  compiled in {time.perf_counter() - t0:.1f} s")
         return compiled

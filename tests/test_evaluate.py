@@ -269,7 +269,7 @@ def test_evaluate_real_tiny_env(tiny_run_dir):
         jnp.zeros(2, jnp.int32),
         jnp.arange(2, dtype=jnp.int32),
     )
-    paired = E.make_paired_rollout(env, policy, sched.total_steps, sched.forward_steps)
+    paired = E.make_rollout(env, policy, sched.total_steps, paired_at=sched.forward_steps)
     both = paired(*args, jnp.int32(-1))
     plain = E.make_rollout(env, policy, sched.total_steps)
     for arm, zero_at in enumerate((-1, sched.forward_steps)):
@@ -378,7 +378,7 @@ def test_zero_memory_at_switch_equals_a_reset_at_the_switch(kind):
     kept = _rmse_with_resets(policy, envs[0], 0, lanes, 20, reset_at=-1)
     np.testing.assert_allclose(normal, kept, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="switch step 20"):
-        E.make_paired_rollout(envs[0], policy, 20, 20)
+        E.make_rollout(envs[0], policy, 20, paired_at=20)
     assert cell.zeroed.backward_rmse() == pytest.approx(P.pooled_rmse(ref[:, n_f:]), rel=1e-5)
     np.testing.assert_array_equal(
         cell.zeroed.success, cell.success
