@@ -1,6 +1,6 @@
 """Which loss teaches a trained run's estimator: its own map and velocity loss, or the policy's?
 
-    python benchmarks/estimator_gradients.py pretrained/deltanet   # 24 envs x 3 windows, ~15 min CPU
+    python benchmarks/estimator_gradients.py pretrained/deltanet   # ~7 min on 2 CPU cores
     python benchmarks/estimator_gradients.py RUN --num-envs 48 --windows 4 --out grads.md
 
 Rebuilds the run from its config with fewer envs (each started on a lane of the checkpoint's

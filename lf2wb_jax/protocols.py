@@ -406,9 +406,9 @@ class GapRecall(NamedTuple):
     # ground, averaged over the steps; where the estimator blurs a gap whose position it is
     # unsure of, the depth spreads over the rims but this sum keeps it, where it forgets the gap
     # the sum goes to 0 (the rims bound what a bias of the flat cells can add)
-    true_mass: np.ndarray | None = None
-    predicted_mass: np.ndarray | None = None
-    steps: int = 0  # steps selected (the weight of the masses when profiles are pooled)
+    true_mass: np.ndarray
+    predicted_mass: np.ndarray
+    steps: int  # steps selected (the weight of the masses when profiles are pooled)
 
 
 def gap_recall_profile(
@@ -429,8 +429,9 @@ def gap_recall_profile(
     true map over the centre columns (|y| <= half_width_m); a gap cell is one of those more than
     depth_m below it. Depths are relative to that flat ground, the truth clipped to +-clip_m as
     the estimator's target is; `true_mass` / `predicted_mass` sum them over the gap cells and
-    their rims within near_m along x (`kept_mass` tells a blurred gap from a forgotten one). Ahead of the body (x > 0) the camera shows the gaps; behind it
-    (x < 0) only the memory can, and walking back that is the ground the robot steps onto."""
+    their rims within near_m along x (`kept_mass` tells a blurred gap from a forgotten one).
+    Ahead of the body (x > 0) the camera shows the gaps; behind it (x < 0) only the memory can,
+    and walking back that is the ground the robot steps onto."""
     truth = np.clip(np.asarray(map_true, np.float64), -clip_m, clip_m)[steps]
     pred = np.asarray(map_pred, np.float64)[steps]
     x, y = np.asarray(offsets)[..., 0], np.asarray(offsets)[..., 1]
@@ -453,16 +454,9 @@ def gap_recall_profile(
         rows = int(math.floor(near_m / dx + 1e-9))  # whole rows within near_m
         pad = np.pad(gap, ((0, 0), (rows, rows), (0, 0)))
         near = np.any([pad[:, i : i + gap.shape[1]] for i in range(2 * rows + 1)], axis=0)
-        cells = np.digitize(x, edges) - 1  # every cell's bin [H, W]
-        in_bin = (
-            lambda v: (
-                np.bincount(  # noqa: E731
-                    np.broadcast_to(cells, v.shape)[near], v[near], n_bins
-                )[:n_bins]
-                / n_steps
-            )
-        )
-        true_mass, pred_mass = in_bin(truth - flat), in_bin(pred - flat)
+        near_idx = np.digitize(np.broadcast_to(x, truth.shape)[near], edges) - 1
+        true_mass = np.bincount(near_idx, (truth - flat)[near], n_bins)[:n_bins] / n_steps
+        pred_mass = np.bincount(near_idx, (pred - flat)[near], n_bins)[:n_bins] / n_steps
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = lambda v: np.where(count > 0, v / np.maximum(count, 1), np.nan)  # noqa: E731
         return GapRecall(
@@ -476,7 +470,7 @@ def kept_mass(r: GapRecall, lo: float, hi: float) -> float:
     [lo, hi) m of body-frame x) that the prediction holds: 1 where the map keeps the gaps (blurred
     or not), 0 where it shows flat ground; NaN without true depth there."""
     sel = (r.x >= lo) & (r.x < hi)
-    true = float(np.sum(r.true_mass[sel])) if r.true_mass is not None else 0.0
+    true = float(np.sum(r.true_mass[sel]))
     return float(np.sum(r.predicted_mass[sel])) / true if true < 0 else float("nan")
 
 
