@@ -69,15 +69,26 @@ pack() {  # pack NAME: the run's config, metrics (and earlier stages'), newest c
     $(cd "$dir" && ls ./*.log ./history.jsonl 2>/dev/null || true)
   split -b 15m -d "$RUNS/$name.tgz" "$OUT/$name.tgz."
   ls -la "$OUT"
+  summary "$name"
+}
+
+summary() {  # summary NAME: what the run trained in this call (iterations since train() began,
+  # compile and median iteration time): the budget counts the compile, which took 262-264 s of
+  # three side-by-side arms' 318 s on a fresh H100 in session 27 and left one update each
+  python3 benchmarks/run_summary.py "$RUNS/$1" --since "$(cat "$RUNS/$1/.iteration_before" \
+    2>/dev/null || echo 0)" || true
 }
 
 train() {  # train NAME MIN [ARGS]: a paper-preset run in $RUNS/NAME with a wall-clock budget
-  local name=$1 minutes=$2 rc=0
+  local name=$1 minutes=$2 rc=0 before
   shift 2
   ensure_machine
+  before=$(python3 benchmarks/run_summary.py "$RUNS/$name" --last 2>/dev/null || echo 0)
+  before=${before:-0}
   python3 train.py --preset "$PRESET" --run-dir "$RUNS/$name" --time-budget-min "$minutes" \
     --run.no-progress --run.checkpoint-every 10 "$@" 2>&1 | tee "$RUNS/$name.log" || rc=$?
   mkdir -p "$RUNS/$name" && mv "$RUNS/$name.log" "$RUNS/$name/train.log"
+  echo "$before" >"$RUNS/$name/.iteration_before"  # for summary, after the run's directory exists
   return $rc
 }
 

@@ -368,6 +368,13 @@ class Tracking:
     # a backward shortfall of 10% of the command leaves a trial short of success's 90% travel.
     forward_shortfall: np.ndarray
     backward_shortfall: np.ndarray
+    # float [N]: the backward travel over seen ground up to the end of the trial (or its fall)
+    # over the commanded backward distance (NaN where it fell going forward or none was
+    # commanded); bool [N]: the success rule applied to these flat trials, the ceiling the 90%
+    # travel bar alone sets with no terrain to fall at (the switch's turn-around counts here,
+    # unlike in the speeds above)
+    backward_fraction: np.ndarray
+    success: np.ndarray
 
     @property
     def n(self) -> int:
@@ -393,12 +400,20 @@ class Tracking:
         """Forward and backward speed shortfall (m/s): (mean, sd across trials, trials) each."""
         return self._stats(self.forward_shortfall), self._stats(self.backward_shortfall)
 
+    def flat_success(self) -> tuple[float, float]:
+        """Percent of the flat trials that pass the success rule, and the median backward
+        fraction over the trials where it is finite (NaN if none is)."""
+        ok = self.backward_fraction[np.isfinite(self.backward_fraction)]
+        median = float(np.median(ok)) if ok.size else float("nan")
+        return 100.0 * float(np.mean(self.success)), median
+
 
 def tracking_from_records(
     protocol: P.Protocol, sched: P.Schedule, rec: dict, settle_s: float
 ) -> Tracking:
-    """Per-trial tracking errors from the rollout records (host arrays [N, T]: vx, cmd_vx,
-    alive, terminated); the first `settle_s` seconds of each phase are left out."""
+    """Per-trial tracking errors from the rollout records (host arrays [N, T]: vx and cmd_vx in
+    m/s, x in m, alive and terminated bool); the first `settle_s` seconds of each phase are left
+    out of the speeds. The backward fraction ends at a trial's fall, as `cell_from_records`'s."""
     vx = rec["vx"].astype(np.float64)
     err = np.abs(vx - rec["cmd_vx"])
     short = np.abs(rec["cmd_vx"]) - np.sign(rec["cmd_vx"]) * vx
@@ -417,6 +432,13 @@ def tracking_from_records(
 
     forward = (t >= settle) & (t < n_f)
     backward = t >= n_f + settle
+    terminated = np.asarray(rec["terminated"], bool)
+    last = np.where(terminated.any(axis=1), terminated.argmax(axis=1), terminated.shape[1] - 1)
+    commanded = P.commanded_backward_distance(rec["cmd_vx"], n_f, sched.dt)
+    seen = P.seen_backward_travel(rec["x"], n_f, end=last)
+    fell_forward = terminated[:, :n_f].any(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fraction = np.where(fell_forward | (commanded <= 0), np.nan, seen / commanded)
     return Tracking(
         protocol,
         settle_s,
@@ -425,6 +447,8 @@ def tracking_from_records(
         rec["terminated"].any(axis=1),
         phase_mean(short, forward),
         phase_mean(short, backward),
+        fraction,
+        P.success(rec["terminated"], rec["x"], rec["cmd_vx"], n_f, sched.dt),
     )
 
 
@@ -642,6 +666,25 @@ def paired_successes(cell: Cell) -> tuple[int, int, float]:
     if cell.zeroed is None:
         raise ValueError("paired_successes: the cell has no memory-zeroed arm")
     kept, zeroed = np.asarray(cell.success, bool), np.asarray(cell.zeroed.success, bool)
+    return _discordant(kept, zeroed)
+
+
+def paired_survival(cell: Cell) -> tuple[int, int, float]:
+    """(trials that reached the switch and survive the walk back with the memory only, with it
+    zeroed only, two-sided sign-test p) of a cell with its ablation. Survival ignores the 90%
+    travel bar: it counts the falls the memory prevents, which a more careful, slower walk back
+    can hide from the success rate (session 27: 33 against 16 trials, p = 0.021, on the H100
+    at step 353 of the lineage, where the successes were 4 against 8)."""
+    if cell.zeroed is None:
+        raise ValueError("paired_survival: the cell has no memory-zeroed arm")
+    reached = ~np.asarray(cell.fell_forward, bool)  # the same in both arms: one forward walk
+    kept = reached & ~np.asarray(cell.fell_backward, bool)
+    zeroed = reached & ~np.asarray(cell.zeroed.fell_backward, bool)
+    return _discordant(kept, zeroed)
+
+
+def _discordant(kept: np.ndarray, zeroed: np.ndarray) -> tuple[int, int, float]:
+    """(True in kept only, True in zeroed only, two-sided exact sign-test p) of two bool [N]."""
     a, b = int(np.sum(kept & ~zeroed)), int(np.sum(zeroed & ~kept))
     n = a + b
     # Integer numerator and denominator: exact, and no float overflow for n > 1023.
@@ -652,6 +695,14 @@ def paired_successes(cell: Cell) -> tuple[int, int, float]:
 def _fmt_paired(cell: Cell) -> str:
     a, b, p = paired_successes(cell)
     return f"{a} / {b} (p = {p:.2g})"
+
+
+def _fmt_survival(cell: Cell) -> str:
+    a, b, p = paired_survival(cell)
+    reached = int(np.sum(~np.asarray(cell.fell_forward, bool)))
+    kept = reached - int(np.sum(cell.fell_backward))
+    zeroed = reached - int(np.sum(cell.zeroed.fell_backward))
+    return f"{kept} / {zeroed} of {reached}; {a} / {b} (p = {p:.2g})"
 
 
 def _fmt_where(cell: Cell) -> str:
@@ -681,14 +732,17 @@ def tracking_table(rows: Sequence[tuple[str, list[Tracking]]]) -> str:
     """Markdown: a row per run and protocol, mean ± sd across trials of |v_x - v_cmd| per phase."""
     head = ["Estimator backbone", "protocol", "trials", "terminated",
             "forward |v_x - v_cmd| (m/s)", "backward |v_x - v_cmd| (m/s)",
-            "forward shortfall (m/s)", "backward shortfall (m/s)"]  # fmt: skip
+            "forward shortfall (m/s)", "backward shortfall (m/s)",
+            "flat success %", "backward travel / commanded (median)"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for label, tracks in rows:
         for t in tracks:
             short_f, short_b = t.shortfalls()
+            flat_rate, flat_fraction = t.flat_success()
             cols = [label, t.protocol.label, str(t.n), str(int(t.terminated.sum())),
                     _fmt_mean_sd(t.forward()), _fmt_mean_sd(t.backward()),
-                    _fmt_mean_sd(short_f), _fmt_mean_sd(short_b)]  # fmt: skip
+                    _fmt_mean_sd(short_f), _fmt_mean_sd(short_b), f"{flat_rate:.1f}",
+                    f"{flat_fraction:.3f}"]  # fmt: skip
             lines.append("| " + " | ".join(cols) + " |")
     return "\n".join(lines)
 
@@ -747,6 +801,11 @@ def write_tables(
             "\nPaired: trials that succeed with the memory only / with it zeroed only (both arms "
             "walk each trial's forward phase once), and the two-sided sign test's p:\n",
             paper_table(rows, _fmt_paired),
+            "\nPaired survival of the walk back, the 90% travel bar left out: of the trials that "
+            "reached the switch, those that survive the backward phase with the memory / with it "
+            "zeroed; then the trials that survive with the memory only / with it zeroed only, "
+            "and the two-sided sign test's p:\n",
+            paper_table(rows, _fmt_survival),
         ]
     if tracking:
         md += [
@@ -755,7 +814,9 @@ def write_tables(
             f"against the command, m/s), leaving out the first {cfg.tracking_settle_s:g} s of each "
             f"phase and any step after a fall; mean ± standard deviation across {cfg.trials} "
             "trials (`--tracking`). The shortfall is the mean of |v_cmd| - sign(v_cmd) v_x over "
-            "the same steps: how much slower than commanded it walks (negative: faster).\n",
+            "the same steps: how much slower than commanded it walks (negative: faster). The "
+            "last two columns apply the success rule to these flat trials, the switch's "
+            "turn-around included: what the 90% travel bar alone leaves of the success rate.\n",
             tracking_table(tracking),
         ]
     paths["markdown"].write_text("\n".join(md) + "\n")
@@ -768,16 +829,23 @@ def write_tables(
                     "fell_backward_pct", "mean_backward_fraction", "past_start_pct",
                     "zeroed_successes",
                     "zeroed_success_pct", "zeroed_ci_low_pct", "zeroed_ci_high_pct",
-                    "zeroed_backward_rmse_m", "device"])  # fmt: skip
+                    "zeroed_backward_rmse_m", "zeroed_fell_backward_pct",
+                    "paired_memory_only", "paired_zeroed_only", "paired_p",
+                    "survived_memory_only", "survived_zeroed_only", "survived_p",
+                    "device"])  # fmt: skip
         for label, cells in rows:
             for c in cells:
                 rate, lo, hi = c.rate()
                 causes = [int((c.causes == i).sum()) for i in range(1, len(CAUSES))]
-                z = ["", "", "", "", ""]
+                z = [""] * 12
                 if c.zeroed is not None:
                     z_rate, z_lo, z_hi = c.zeroed.rate()
+                    pa, pb, pp = paired_successes(c)
+                    sa, sb, sp = paired_survival(c)
                     z = [int(c.zeroed.success.sum()), f"{z_rate:.2f}", f"{z_lo:.2f}",
-                         f"{z_hi:.2f}", f"{c.zeroed.backward_rmse():.5f}"]  # fmt: skip
+                         f"{z_hi:.2f}", f"{c.zeroed.backward_rmse():.5f}",
+                         f"{c.zeroed.fall_rates()[1]:.2f}", pa, pb, f"{pp:.4g}", sa, sb,
+                         f"{sp:.4g}"]  # fmt: skip
                 w.writerow([label, c.protocol.name, c.protocol.forward_s, c.protocol.backward_s,
                             c.delta, c.n, int(c.success.sum()), f"{rate:.2f}", f"{lo:.2f}",
                             f"{hi:.2f}", f"{c.collision_rate():.2f}",
@@ -795,15 +863,17 @@ def write_tables(
                         "settle_s", "forward_mean_mps", "forward_sd_mps", "forward_trials",
                         "backward_mean_mps", "backward_sd_mps", "backward_trials",
                         "forward_shortfall_mps", "backward_shortfall_mps",
-                        "device"])  # fmt: skip
+                        "flat_success_pct", "median_backward_fraction", "device"])  # fmt: skip
             for label, tracks in tracking:
                 for t in tracks:
                     (fm, fs, fn), (bm, bs, bn) = t.forward(), t.backward()
                     (fsh, _, _), (bsh, _, _) = t.shortfalls()
+                    flat_rate, flat_fraction = t.flat_success()
                     w.writerow([label, t.protocol.name, t.protocol.forward_s,
                                 t.protocol.backward_s, t.n, int(t.terminated.sum()), t.settle_s,
                                 f"{fm:.5f}", f"{fs:.5f}", fn, f"{bm:.5f}", f"{bs:.5f}", bn,
-                                f"{fsh:.5f}", f"{bsh:.5f}", device])  # fmt: skip
+                                f"{fsh:.5f}", f"{bsh:.5f}", f"{flat_rate:.2f}",
+                                f"{flat_fraction:.4f}", device])  # fmt: skip
     write_trials(paths["trials_csv"], rows)
     traces = {
         f"{label}/{c.protocol.name}/{c.delta:g}": P.mean_trace(c.rmse[:, c.forward_steps :])

@@ -344,6 +344,27 @@ def test_paired_successes_count_the_discordant_trials_with_a_sign_test():
         E.paired_successes(SimpleNamespace(success=np.array([t]), zeroed=None))
 
 
+def test_paired_survival_counts_the_walks_back_survived_by_one_arm_only():
+    t, f = True, False
+    cell = SimpleNamespace(
+        fell_forward=np.array([t, f, f, f, f, f]),  # trial 0 never walked back: not "of 5"
+        fell_backward=np.array([f, f, t, f, f, t]),
+        zeroed=SimpleNamespace(fell_backward=np.array([f, t, f, t, f, t])),
+    )
+    # memory only: trials 1 and 3; zeroed only: trial 2; both: 4; neither: 5
+    assert E.paired_survival(cell) == (2, 1, 1.0)
+    assert E._fmt_survival(cell) == "3 / 2 of 5; 2 / 1 (p = 1)"
+    many = SimpleNamespace(
+        fell_forward=np.zeros(12, bool),
+        fell_backward=np.array([f] * 11 + [t]),
+        zeroed=SimpleNamespace(fell_backward=np.array([t] * 10 + [f, f])),
+    )
+    a, b, p = E.paired_survival(many)  # 10 / 1: p = 2 (C(11,0) + C(11,1)) / 2^11
+    assert (a, b) == (10, 1) and p == pytest.approx(2 * 12 / 2048)
+    with pytest.raises(ValueError, match="no memory-zeroed arm"):
+        E.paired_survival(SimpleNamespace(fell_forward=cell.fell_forward, zeroed=None))
+
+
 def test_the_plan_counts_the_ablation_as_one_more_backward_phase():
     cfg = _cfg(protocols=("P1", "P3"), durations=(), trials=4, zero_memory_at_switch=True)
     p1, p3 = 500 + 500, 1000 + 1000  # steps of P1 (10 s -> 10 s) and P3 (20 s -> 20 s)
@@ -441,7 +462,8 @@ def test_tracking_error_per_phase_from_records():
     alive[2, 8:] = False
     terminated = np.zeros((3, 10), bool)
     terminated[2, 7] = True
-    rec = {"vx": vx, "cmd_vx": cmd, "alive": alive, "terminated": terminated}
+    x = np.cumsum(vx * sched.dt, axis=1)  # base x after each step
+    rec = {"vx": vx, "cmd_vx": cmd, "alive": alive, "terminated": terminated, "x": x}
     tr = E.tracking_from_records(sched.protocol, sched, rec, settle_s=0.02)
     np.testing.assert_allclose(tr.forward_error, [0.1, 0.3, 0.2], atol=1e-12)
     np.testing.assert_allclose(tr.backward_error, [0.1, 0.0, 0.2], atol=1e-12)  # step 6 only
@@ -455,6 +477,19 @@ def test_tracking_error_per_phase_from_records():
     np.testing.assert_allclose(tr.backward_shortfall, [0.1, 0.0, 0.2], atol=1e-12)
     (f_mean, _, _), (b_mean, _, b_n) = tr.shortfalls()
     assert (f_mean, b_mean, b_n) == pytest.approx((0.0, 0.1, 3))
+    # The success rule on these trials, the switch's first step included: commanded 0.4 m/s x 5
+    # steps; trial 0 walks back at 0.3 (0.75 of it), trial 1 all of it, trial 2 up to its fall
+    # at step 7 (its 5 m/s then carries it forward: -2.3 of it; the steps after do not count).
+    ends = [10, 10, 8]
+    walked = [-vx[i, 5:e].sum() / (0.4 * 5) for i, e in enumerate(ends)]
+    np.testing.assert_allclose(tr.backward_fraction, walked, rtol=1e-9)
+    np.testing.assert_allclose(walked, [0.75, 1.0, -2.3], rtol=1e-9)
+    np.testing.assert_array_equal(tr.success, [False, True, False])
+    assert tr.flat_success() == pytest.approx((100 / 3, 0.75))
+    # A trial that falls going forward has no backward fraction.
+    terminated[1, 3] = True
+    tr = E.tracking_from_records(sched.protocol, sched, {**rec, "terminated": terminated}, 0.02)
+    assert np.isnan(tr.backward_fraction[1]) and not tr.success[1]
 
 
 def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(
@@ -487,6 +522,7 @@ def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(
     assert md.startswith("# Policy evaluation: deltanet (run)\n")
     assert "(evaluation)" not in md and "## Memory zeroed at the forward->backward switch" in md
     assert "Paired: trials that succeed with the memory only" in md
+    assert "Paired survival of the walk back" in md
     assert "| deltanet (run) | P1 (F0.2s->B0.2s) | 3 | 0 | 0.100 ± 0.000 | 0.200 ± 0.000 |" in md
     row = next(csv.DictReader(paths["csv"].open()))
     assert row["zeroed_successes"] == "1" and float(row["zeroed_backward_rmse_m"]) > 0
@@ -496,6 +532,9 @@ def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(
     assert float(track["forward_mean_mps"]) == pytest.approx(0.1, abs=1e-5)
     assert float(track["backward_mean_mps"]) == pytest.approx(0.2, abs=1e-5)
     assert track["backward_trials"] == "3" and track["settle_s"] == "0.04"
+    # The crafted flat lane moves x by the command itself: every trial walks all of it back.
+    assert track["flat_success_pct"] == "100.00"
+    assert float(track["median_backward_fraction"]) == pytest.approx(1.0, abs=1e-4)
     # Without --tracking, a later evaluation of the run into --out-dir leaves RUN/eval as it was
     # and writes no tracking table, and one into RUN/eval removes the earlier tracking table.
     quick = [str(run), "--protocols", "P1", "--durations", "P1=0.2,0.2", "--deltas", "0.2",

@@ -3,11 +3,14 @@ bad argument check there would cost a scarce device call. These checks run in se
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 from pathlib import Path
 
 import pytest
+
+from benchmarks import run_summary
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted((REPO / "benchmarks").glob("*.sh"))
@@ -139,6 +142,11 @@ def test_the_compilation_cache_goes_to_out_and_comes_back_from_a_carried_archive
     (cache / "sub" / "entry").write_bytes(b"newer")  # a warm machine: its own cache wins
     kept = _compare(tmp_path, "a=--seed=1", JAX_CACHE_ARCHIVE=str(archive))
     assert "restored" not in kept.stdout and (cache / "sub" / "entry").read_bytes() == b"newer"
+    # A cache too large to carry is not saved: its parts would only take files from the call.
+    (cache / "sub" / "entry").write_bytes(os.urandom(3 * 2**20))  # incompressible, 3 MiB
+    big = _compare(tmp_path, "a=--seed=1", JAX_CACHE_MAX_MIB="1")
+    assert "is 3 MiB, over JAX_CACHE_MAX_MIB=1: not saved" in big.stdout, big.stdout
+    assert not list((tmp_path / "out").glob("jax_cache.tgz.*"))
 
 
 def _memory_gpu(
@@ -203,3 +211,38 @@ def test_memory_gpu_parts_run_in_order_and_keep_the_estimators_notebook02_reuses
         "notebooks/02_forgetting_and_overload.py",
     ]
     assert not (raw / "estimators.msgpack").exists()
+
+
+def test_run_summary_counts_this_calls_rows_and_survives_a_torn_line(tmp_path, capsys):
+    """gpu_train.sh's one line per run: the rows after the iteration logged before the call."""
+    rows = [
+        {"iteration": i, "time/iteration_s": t, "time/compile_s": c}
+        for i, t, c in [
+            (1, 3.0, 90.0),
+            (2, 3.1, 90.0),
+            (3, 9.0, 21.0),
+            (4, 3.4, 21.0),
+            (5, 3.6, 21.0),
+        ]
+    ]
+    text = "\n".join(map(json.dumps, rows)) + '\n\n{"iteration": 6, "time/itera'  # killed mid-write
+    (tmp_path / "metrics.jsonl").write_text(text)
+    assert [r["iteration"] for r in run_summary.read_rows(tmp_path / "metrics.jsonl")] == [
+        1,
+        2,
+        3,
+        4,
+        5,
+    ]
+    # The first row of the call (its compile's iteration) is left out of the median.
+    assert run_summary.main([str(tmp_path), "--since", "2"]) == 0
+    assert capsys.readouterr().out == (
+        f"{tmp_path.name}: iterations 3 -> 5 in this call (3), compile 21 s, "
+        "median iteration 3.50 s\n"
+    )
+    run_summary.main([str(tmp_path), "--since", "5"])
+    assert "no iterations after 5 in this call" in capsys.readouterr().out
+    run_summary.main([str(tmp_path), "--last"])
+    assert capsys.readouterr().out == "5\n"
+    run_summary.main([str(tmp_path / "missing"), "--last"])  # a fresh arm: nothing before it
+    assert capsys.readouterr().out == "0\n"
