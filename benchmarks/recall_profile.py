@@ -37,15 +37,22 @@ REGIONS = (
 )
 
 
-def _parse(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+def rollout_parser(description: str, types: str, deltas: str) -> argparse.ArgumentParser:
+    """The options of a command that rolls a checkpoint out on lanes (type x delta x seed)."""
+    p = argparse.ArgumentParser(
+        description=description, formatter_class=argparse.RawTextHelpFormatter
+    )
     p.add_argument("run_dir", type=Path, help="training run directory (or pretrained/deltanet)")
     p.add_argument("--protocol", default="P1")
-    p.add_argument("--types", default="gaps,offset_gaps", help="comma list of terrain types")
-    p.add_argument("--deltas", default="0.11,0.22", help="comma list in (0, 1]")
+    p.add_argument("--types", default=types, help="comma list of terrain types")
+    p.add_argument("--deltas", default=deltas, help="comma list in (0, 1]")
     p.add_argument("--seeds", type=int, default=2, help="rollouts per type and delta (seeds 0..)")
-    p.add_argument("--early-s", type=float, default=2.0, help="the backward phase's first part (s)")
     p.add_argument("--out", type=Path, default=None, help="also write the table here")
+    return p
+
+
+def parse_rollout_args(p: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse `rollout_parser`'s options: types and deltas as lists, each checked (exit 2)."""
     args = p.parse_args(argv)
     from envs.terrain import TERRAIN_TYPES
 
@@ -60,6 +67,13 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         p.error(str(err))
     if args.seeds < 1:
         p.error(f"--seeds must be >= 1, got {args.seeds}")
+    return args
+
+
+def _parse(argv: list[str] | None) -> argparse.Namespace:
+    p = rollout_parser(__doc__, "gaps,offset_gaps", "0.11,0.22")
+    p.add_argument("--early-s", type=float, default=2.0, help="the backward phase's first part (s)")
+    args = parse_rollout_args(p, argv)
     if not args.early_s > 0:
         p.error(f"--early-s must be > 0 s, got {args.early_s}")
     return args

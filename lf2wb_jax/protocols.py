@@ -474,6 +474,105 @@ def kept_mass(r: GapRecall, lo: float, hi: float) -> float:
     return float(np.sum(r.predicted_mass[sel])) / true if true < 0 else float("nan")
 
 
+# The ground the robot walks onto next, walking back: classes of `terrain_behind`.
+TERRAIN_CLASSES = ("flat", "step up", "step down", "gap")
+
+
+def terrain_behind(
+    map_true: np.ndarray,
+    offsets: np.ndarray,
+    behind_m: tuple[float, float] = (-0.7, -0.2),
+    under_m: float = 0.2,
+    half_width_m: float = 0.25,
+    step_m: float = 0.05,
+    gap_m: float = 0.3,
+) -> np.ndarray:
+    """Per step, the class (index into TERRAIN_CLASSES) of the ground just behind the body
+    relative to the ground under it, from the true body-frame map: int [T].
+
+    map_true [T, H, W] (terrain minus base height, m), offsets [H, W, 2] the cells' body-frame
+    (x, y) (m). Over the centre columns (|y| <= half_width_m), the ground under the body is the
+    median over |x| <= under_m, and the cells with x in `behind_m` (where the hind feet step
+    next walking back) are compared with it: a cell more than gap_m below is a "gap", else one
+    more than step_m above a "step up", else one more than step_m below a "step down", else
+    "flat". A gap outranks a step, and a step up a step down."""
+    truth = np.asarray(map_true, np.float64)
+    x, y = np.asarray(offsets)[..., 0], np.asarray(offsets)[..., 1]
+    centre = np.abs(y) <= half_width_m
+    under = centre & (np.abs(x) <= under_m)
+    behind = centre & (x >= behind_m[0]) & (x <= behind_m[1])
+    if not under.any() or not behind.any():
+        raise ValueError(
+            f"terrain_behind: the map has no centre cells under the body (|x| <= {under_m}) or "
+            f"behind it (x in {behind_m})"
+        )
+    ground = np.median(truth[:, under], axis=1)[:, None]
+    rel = truth[:, behind] - ground  # [T, cells]
+    return np.select(
+        [rel.min(axis=1) < -gap_m, rel.max(axis=1) > step_m, rel.min(axis=1) < -step_m],
+        [3, 1, 2],
+        default=0,
+    )
+
+
+class BackwardSpeed(NamedTuple):
+    """Backward-phase walking speed by the terrain behind the body (TERRAIN_CLASSES): per class
+    [C], the steps counted, the mean backward speed (m/s, NaN without steps) and the share of
+    those steps on which the robot stalled."""
+
+    classes: tuple[str, ...]
+    steps: np.ndarray  # [C] int
+    speed: np.ndarray  # [C] m/s, positive walking back
+    stalled: np.ndarray  # [C] share in [0, 1]
+
+
+def backward_speed_by_terrain(
+    x: np.ndarray,
+    selected: np.ndarray,
+    terrain: np.ndarray,
+    dt: float = CONTROL_DT,
+    window_s: float = 0.2,
+    stall_mps: float = 0.1,
+) -> BackwardSpeed:
+    """The mean backward speed per terrain class over the selected steps of one trajectory.
+
+    x [T] base position along the lane (m, the forward direction positive), selected [T] bool
+    (e.g. backward-phase steps before any fall), terrain [T] class indices (`terrain_behind`).
+    The speed at step t is -(x[t + k] - x[t - k]) / (2 k dt) over a centred window of about
+    window_s (a gait cycle's oscillation averaged out; steps without the whole window are left
+    out); a step below stall_mps is a stall."""
+    x = np.asarray(x, np.float64)
+    k = max(1, round(window_s / (2 * dt)))
+    t = np.arange(len(x))
+    inside = (t >= k) & (t < len(x) - k)
+    speed = np.full(len(x), np.nan)
+    speed[inside] = -(x[t[inside] + k] - x[t[inside] - k]) / (2 * k * dt)
+    use = np.asarray(selected, bool) & inside
+    classes = np.asarray(terrain)[use]
+    v = speed[use]
+    n = len(TERRAIN_CLASSES)
+    steps = np.bincount(classes, minlength=n)[:n]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(steps > 0, np.bincount(classes, v, n)[:n] / np.maximum(steps, 1), np.nan)
+        slow = np.bincount(classes, (v < stall_mps).astype(float), n)[:n]
+        stalled = np.where(steps > 0, slow / np.maximum(steps, 1), np.nan)
+    return BackwardSpeed(TERRAIN_CLASSES, steps, mean, stalled)
+
+
+def pool_backward_speeds(parts: Sequence[BackwardSpeed]) -> BackwardSpeed:
+    """Several trajectories' `BackwardSpeed` as one over all their steps (step-weighted)."""
+    n = len(TERRAIN_CLASSES)
+    steps = np.sum([p.steps for p in parts], axis=0) if parts else np.zeros(n, int)
+
+    def total(field: str) -> np.ndarray:
+        return np.sum([np.nan_to_num(getattr(p, field)) * p.steps for p in parts], axis=0)
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        speed = np.where(steps > 0, total("speed") / np.maximum(steps, 1), np.nan)
+        stalled = np.where(steps > 0, total("stalled") / np.maximum(steps, 1), np.nan)
+    return BackwardSpeed(TERRAIN_CLASSES, np.asarray(steps, int), speed, stalled)
+
+
 # ----------------------------------------------------------------------------- figure
 
 

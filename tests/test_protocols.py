@@ -257,3 +257,68 @@ def test_recall_profiles_pool_like_one_profile_of_all_steps():
     text = table(both, both, "### t")
     # header + rows, then the kept-mass table: header + 3 regions
     assert text.count("\n| ") == 1 + int((both.count >= 30).sum()) + 1 + 3
+
+
+def test_terrain_behind_classifies_the_ground_the_hind_feet_step_onto_walking_back():
+    xs = np.round(np.arange(-1.0, 1.01, 0.1), 2)  # 21 rows, row 0 rearmost
+    ys = np.array([-0.1, 0.0, 0.1, 0.5])  # the last column is outside the centre band
+    offsets = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
+    row = {float(x): i for i, x in enumerate(xs)}
+    truth = np.full((6, len(xs), len(ys)), -0.33)
+    truth[1, row[-0.5], :3] += 0.1  # a step up behind
+    truth[2, row[-0.7] : row[-0.4] + 1, :3] -= 0.1  # a step down behind
+    truth[3, row[-0.3], :3] -= 0.6  # a gap behind, and a step up beside it: the gap wins
+    truth[3, row[-0.6], :3] += 0.2
+    truth[4, row[-0.9], :3] -= 0.6  # a gap beyond the window, and a deep cell outside the band
+    truth[4, row[-0.5], 3] -= 0.6
+    truth[5] += 0.2  # the whole map higher (the base lower): still flat
+    classes = P.terrain_behind(truth, offsets)
+    assert [P.TERRAIN_CLASSES[c] for c in classes] == [
+        "flat", "step up", "step down", "gap", "flat", "flat",
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match="no centre cells"):
+        P.terrain_behind(truth, offsets, behind_m=(-3.0, -2.0))
+
+
+def test_backward_speed_by_terrain_on_a_crafted_walk_back():
+    """0.5 m/s back over flat ground, a stall in front of a step up, then 0.3 m/s; the steps
+    whose 0.2 s window straddles two segments are not selected."""
+    dt, k = 0.02, 5
+    v = np.array([0.5] * 30 + [0.0] * 30 + [0.3] * 30)
+    x = 10.0 - np.concatenate([[0.0], np.cumsum(v[:-1] * dt)])  # x after each step
+    terrain = np.array([0] * 30 + [1] * 30 + [0] * 30)
+    t = np.arange(90)
+    selected = np.zeros(90, bool)
+    for lo in (0, 30, 60):  # the steps whose whole window lies in one segment
+        selected[(t >= lo + k) & (t < lo + 30 - k)] = True
+    r = P.backward_speed_by_terrain(x, selected, terrain, dt, window_s=0.2)
+    assert r.classes == P.TERRAIN_CLASSES
+    np.testing.assert_array_equal(r.steps, [40, 20, 0, 0])
+    np.testing.assert_allclose(r.speed[:2], [(20 * 0.5 + 20 * 0.3) / 40, 0.0], atol=1e-9)
+    np.testing.assert_allclose(r.stalled[:2], [0.0, 1.0])
+    assert np.isnan(r.speed[2:]).all() and np.isnan(r.stalled[2:]).all()
+    # Pooled with a second walk of one flat step at 0.8 m/s: step-weighted means.
+    other = P.BackwardSpeed(P.TERRAIN_CLASSES, np.array([1, 0, 0, 0]),
+                            np.array([0.8, np.nan, np.nan, np.nan]),
+                            np.array([0.0, np.nan, np.nan, np.nan]))  # fmt: skip
+    pooled = P.pool_backward_speeds([r, other])
+    np.testing.assert_array_equal(pooled.steps, [41, 20, 0, 0])
+    np.testing.assert_allclose(pooled.speed[:2], [(20 * 0.5 + 20 * 0.3 + 0.8) / 41, 0.0])
+    # Every step selected: the first and last k steps have no whole window and are left out.
+    assert P.backward_speed_by_terrain(x, np.ones(90, bool), terrain, dt).steps.sum() == 90 - 2 * k
+    assert np.isnan(pooled.speed[3])
+
+
+def test_backward_speed_table_reads_each_class_against_flat_ground():
+    from benchmarks.backward_speed import table
+
+    speeds = P.BackwardSpeed(P.TERRAIN_CLASSES, np.array([30, 10, 0, 10]),
+                             np.array([0.5, 0.25, np.nan, 0.1]),
+                             np.array([0.0, 0.4, np.nan, 0.9]))  # fmt: skip
+    relative = speeds._replace(speed=speeds.speed / 0.5)  # a command of 0.5 m/s
+    md = table(speeds, relative, "### title").splitlines()
+    assert md[0] == "### title"
+    assert "| flat | 30 | 0.60 | 0.500 | 1.00 | 1.00 | 0.00 |" in md
+    assert "| step up | 10 | 0.20 | 0.250 | 0.50 | 0.50 | 0.40 |" in md
+    assert "| step down | 0 | 0.00 | | | | |" in md
+    assert "| gap | 10 | 0.20 | 0.100 | 0.20 | 0.20 | 0.90 |" in md
