@@ -19,6 +19,7 @@ recording's key). A class's speed over the flat row's is what that ground costs.
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -81,14 +82,28 @@ def main(argv: list[str] | None = None) -> None:
         "--settle-s", type=float, default=1.0,
         help="seconds after the switch left out (the turn-around), as evaluate --tracking does",
     )  # fmt: skip
+    p.add_argument(
+        "--collision", default=None,
+        help="roll out with this env.control.collision instead of the run's (feet, feet_shanks, "
+        "all): does the walk back slow where the shanks touch (issue 16)?",
+    )  # fmt: skip
     args = parse_rollout_args(p, argv)
     if not args.settle_s >= 0:
         p.error(f"--settle-s must be >= 0 s, got {args.settle_s}")
+    from envs.lite3 import COLLISION_MODES
+
+    if args.collision is not None and args.collision not in COLLISION_MODES:
+        p.error(f"--collision: unknown {args.collision!r}; known {', '.join(COLLISION_MODES)}")
     enable_compilation_cache()
     from lf2wb_jax import train
     from lf2wb_jax.recording import record_loaded_policy
 
     policy = train.load_policy(args.run_dir)
+    if args.collision is not None:  # the same policy in another contact model
+        env = policy.config.env
+        env = replace(env, control=replace(env.control, collision=args.collision))
+        policy = replace(policy, config=replace(policy.config, env=env))
+    collision = policy.config.env.control.collision
     parts: list[P.BackwardSpeed] = []
     relative: list[P.BackwardSpeed] = []
     for kind in args.types:
@@ -124,7 +139,8 @@ def main(argv: list[str] | None = None) -> None:
     title = (
         f"### Backward speed by the ground behind, {args.run_dir} ({args.protocol}; "
         f"{', '.join(args.types)}; delta {', '.join(f'{d:g}' for d in args.deltas)}; "
-        f"{args.seeds} seeds each; the first {args.settle_s:g} s after the switch left out; "
+        f"{args.seeds} seeds each; collision {collision}; the first {args.settle_s:g} s after the "
+        "switch left out; "
         f"{device_description()})"
     )
     pooled = P.pool_backward_speeds(parts), P.pool_backward_speeds(relative)
