@@ -28,7 +28,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks._report import emit  # noqa: E402
-from benchmarks.recall_profile import parse_rollout_args, rollout_parser  # noqa: E402
+from benchmarks.recall_profile import (  # noqa: E402
+    parse_rollout_args,
+    recorded_rollouts,
+    rollout_parser,
+)
 from lf2wb_jax import protocols as P  # noqa: E402
 from lf2wb_jax.jax_setup import device_description, enable_compilation_cache  # noqa: E402
 
@@ -58,18 +62,19 @@ def table(speeds: P.BackwardSpeed, relative: P.BackwardSpeed, title: str) -> str
     return "\n".join(rows)
 
 
-def commanded_backward_speed(
-    policy: Any, protocol: str, delta: float, kind: str, seed: int
-) -> float:
-    """The backward speed (m/s) the recorded episode was commanded: the env's reset on the same
-    key as `recording.record_loaded_policy` (lane 0 of the protocol env, clock 0)."""
+def commanded_backward_speed(policy: Any, protocol: str, rec: Any) -> float:
+    """The backward speed (m/s) a recorded episode was commanded: the env's reset on the same
+    key as `recording.record_loaded_policy` (lane 0 of the protocol env, clock 0), from the
+    recording's metadata (delta, terrain type, seed)."""
     import jax
     import jax.numpy as jnp
 
     from lf2wb_jax.recording import protocol_env
 
     proto = P.get_protocols([protocol])[0]
-    env = protocol_env(policy.config.env, proto, delta, kind, seed)
+    meta = rec.metadata
+    seed = meta["seed"]
+    env = protocol_env(policy.config.env, proto, meta["delta"], meta["terrain_type"], seed)
     zero = jnp.int32(0)
     state = env.reset_on_lane(jax.random.key(seed), zero, zero, zero, render=False)
     return float(state.info["speeds"][1])
@@ -96,7 +101,6 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"--collision: unknown {args.collision!r}; known {', '.join(COLLISION_MODES)}")
     enable_compilation_cache()
     from lf2wb_jax import train
-    from lf2wb_jax.recording import record_loaded_policy
 
     policy = train.load_policy(args.run_dir)
     if args.collision is not None:  # the same policy in another contact model
@@ -106,36 +110,28 @@ def main(argv: list[str] | None = None) -> None:
     collision = policy.config.env.control.collision
     parts: list[P.BackwardSpeed] = []
     relative: list[P.BackwardSpeed] = []
-    for kind in args.types:
-        for delta in args.deltas:
-            for seed in range(args.seeds):
-                rec = record_loaded_policy(
-                    policy, args.protocol, delta, seed, kind, run_dir=args.run_dir
-                )
-                end = rec.done_step if rec.done_step >= 0 else len(rec.phase)
-                back = (np.arange(len(rec.phase)) < end) & (rec.phase == P.BACKWARD)
-                settled = np.cumsum(rec.phase == P.BACKWARD) * rec.dt > args.settle_s
-                terrain = P.terrain_behind(rec.map_true, rec.map_offsets)
-                x, use = rec.base_pos[:, 0], back & settled
-                part = P.backward_speed_by_terrain(x, use, terrain, rec.dt)
-                parts.append(part)
-                cmd = commanded_backward_speed(policy, args.protocol, delta, kind, seed)
-                # x over the command: speeds in units of it
-                relative.append(P.backward_speed_by_terrain(x / cmd, use, terrain, rec.dt))
-                line = f"{kind} delta={delta:g} seed {seed} (commanded {cmd:.2f} m/s): " + (
-                    f"ended at step {end} ({rec.termination})" if end < len(rec.phase) else "ran"
-                )
-                if back.any():
-                    switch = int(np.argmax(back))
-                    line += f", walked back {x[switch - 1] - x[end - 1]:.2f} m; by the ground: "
-                    line += ", ".join(
-                        f"{n} {v:.2f} m/s ({k} steps)"
-                        for n, v, k in zip(part.classes, part.speed, part.steps, strict=True)
-                        if k
-                    )
-                else:
-                    line += ", before the switch: no walk back"
-                print(line, flush=True)
+    for label, rec, end in recorded_rollouts(policy, args):
+        back = (np.arange(len(rec.phase)) < end) & (rec.phase == P.BACKWARD)
+        settled = np.cumsum(rec.phase == P.BACKWARD) * rec.dt > args.settle_s
+        terrain = P.terrain_behind(rec.map_true, rec.map_offsets)
+        x, use = rec.base_pos[:, 0], back & settled
+        part = P.backward_speed_by_terrain(x, use, terrain, rec.dt)
+        parts.append(part)
+        cmd = commanded_backward_speed(policy, args.protocol, rec)
+        # x over the command: speeds in units of it
+        relative.append(P.backward_speed_by_terrain(x / cmd, use, terrain, rec.dt))
+        line = f"{label}, commanded {cmd:.2f} m/s back"
+        if back.any():
+            switch = int(np.argmax(back))
+            line += f", walked back {x[switch - 1] - x[end - 1]:.2f} m; by the ground: "
+            line += ", ".join(
+                f"{n} {v:.2f} m/s ({k} steps)"
+                for n, v, k in zip(part.classes, part.speed, part.steps, strict=True)
+                if k
+            )
+        else:
+            line += ", before the switch: no walk back"
+        print(line, flush=True)
     title = (
         f"### Backward speed by the ground behind, {args.run_dir} ({args.protocol}; "
         f"{', '.join(args.types)}; delta {', '.join(f'{d:g}' for d in args.deltas)}; "

@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -68,6 +69,25 @@ def parse_rollout_args(p: argparse.ArgumentParser, argv: list[str] | None) -> ar
     if args.seeds < 1:
         p.error(f"--seeds must be >= 1, got {args.seeds}")
     return args
+
+
+def recorded_rollouts(policy: Any, args: argparse.Namespace) -> Iterator[tuple[str, Any, int]]:
+    """The policy's recorded rollout on each (type, delta, seed) of `rollout_parser`'s options:
+    (a "TYPE delta=D seed S: ended at step N (cause)" or "...: ran" label, the recording, the
+    frame where it ended, len(phase) if it ran to the end)."""
+    from lf2wb_jax.recording import record_loaded_policy
+
+    for kind in args.types:
+        for delta in args.deltas:
+            for seed in range(args.seeds):
+                rec = record_loaded_policy(
+                    policy, args.protocol, delta, seed, kind, run_dir=args.run_dir
+                )
+                end = rec.done_step if rec.done_step >= 0 else len(rec.phase)
+                label = f"{kind} delta={delta:g} seed {seed}: " + (
+                    f"ended at step {end} ({rec.termination})" if end < len(rec.phase) else "ran"
+                )
+                yield label, rec, end
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
@@ -156,7 +176,6 @@ def main(argv: list[str] | None = None) -> None:
     args = _parse(argv)
     enable_compilation_cache()
     from lf2wb_jax import train
-    from lf2wb_jax.recording import record_loaded_policy
 
     policy = train.load_policy(args.run_dir)
     phases: dict[int, list[P.GapRecall]] = {P.FORWARD: [], P.BACKWARD: []}
@@ -165,34 +184,20 @@ def main(argv: list[str] | None = None) -> None:
         f"backward, after {args.early_s:g} s",
     )
     parts: dict[str, list[P.GapRecall]] = {early_name: [], late_name: []}
-    for kind in args.types:
-        for delta in args.deltas:
-            for seed in range(args.seeds):
-                rec = record_loaded_policy(
-                    policy, args.protocol, delta, seed, kind, run_dir=args.run_dir
-                )
-                end = rec.done_step if rec.done_step >= 0 else len(rec.phase)
-                alive = np.arange(len(rec.phase)) < end
-                profile = lambda sel, rec=rec: P.gap_recall_profile(  # noqa: E731
-                    rec.map_true, rec.map_pred, rec.map_offsets, sel
-                )
-                for phase, found in phases.items():
-                    found.append(profile(alive & (rec.phase == phase)))
-                # Right after the switch the ground behind was seen seconds ago; later, longer.
-                back = alive & (rec.phase == P.BACKWARD)
-                since = np.cumsum(rec.phase == P.BACKWARD) * rec.dt
-                parts[early_name].append(profile(back & (since <= args.early_s)))
-                parts[late_name].append(profile(back & (since > args.early_s)))
-                print(
-                    f"{kind} delta={delta:g} seed {seed}: "
-                    + (
-                        f"ended at step {end} ({rec.termination})"
-                        if end < len(rec.phase)
-                        else "ran"
-                    )
-                    + f", x {rec.base_pos[0, 0]:.2f} -> max {rec.base_pos[:end, 0].max():.2f} m",
-                    flush=True,
-                )
+    for label, rec, end in recorded_rollouts(policy, args):
+        alive = np.arange(len(rec.phase)) < end
+        profile = lambda sel, rec=rec: P.gap_recall_profile(  # noqa: E731
+            rec.map_true, rec.map_pred, rec.map_offsets, sel
+        )
+        for phase, found in phases.items():
+            found.append(profile(alive & (rec.phase == phase)))
+        # Right after the switch the ground behind was seen seconds ago; later, longer.
+        back = alive & (rec.phase == P.BACKWARD)
+        since = np.cumsum(rec.phase == P.BACKWARD) * rec.dt
+        parts[early_name].append(profile(back & (since <= args.early_s)))
+        parts[late_name].append(profile(back & (since > args.early_s)))
+        x = rec.base_pos[:, 0]
+        print(f"{label}, x {x[0]:.2f} -> max {x[:end].max():.2f} m", flush=True)
     title = (
         f"### Gap recall of {args.run_dir} ({args.protocol}; {', '.join(args.types)}; delta "
         f"{', '.join(f'{d:g}' for d in args.deltas)}; {args.seeds} seeds each; "

@@ -309,6 +309,20 @@ class Cell:
         return float(np.nanmean(reached)) if np.isfinite(reached).any() else float("nan")
 
 
+def _trial_end(terminated: np.ndarray) -> np.ndarray:
+    """Where each trial ended, int [N] from terminated bool [N, T]: its terminating step (x is
+    recorded after that step), else the last step."""
+    return np.where(terminated.any(axis=1), terminated.argmax(axis=1), terminated.shape[1] - 1)
+
+
+def _backward_fraction(
+    travel: np.ndarray, commanded: np.ndarray, fell_forward: np.ndarray
+) -> np.ndarray:
+    """Backward travel over the commanded backward distance, [N] (both m); NaN for a trial that
+    fell before the switch or was commanded no distance."""
+    return np.where(fell_forward | (commanded <= 0), np.nan, travel / np.maximum(commanded, 1e-9))
+
+
 def cell_from_records(
     protocol: P.Protocol, delta: float, sched: P.Schedule, rec: dict, dt: float
 ) -> Cell:
@@ -321,8 +335,7 @@ def cell_from_records(
     rmse = np.where(rec["alive"], rec["rmse"], np.nan)
     fell_forward = terminated[:, :n_f].any(axis=1)
     x = np.asarray(rec["x"], np.float64)
-    # Where the trial ended: its terminating step (x after that step), else the last step.
-    last = np.where(terminated.any(axis=1), terminated.argmax(axis=1), terminated.shape[1] - 1)
+    last = _trial_end(terminated)
     travelled = P.backward_travel(rec["x"], n_f, end=last)
     seen = P.seen_backward_travel(rec["x"], n_f, end=last)
     commanded = P.commanded_backward_distance(rec["cmd_vx"], n_f, dt)
@@ -337,7 +350,7 @@ def cell_from_records(
         rmse,
         fell_forward,
         terminated[:, n_f:].any(axis=1),
-        np.where(fell_forward | (commanded <= 0), np.nan, travelled / np.maximum(commanded, 1e-9)),
+        _backward_fraction(travelled, commanded, fell_forward),
         ~fell_forward & (seen < travelled),
         np.stack(
             [
@@ -433,12 +446,9 @@ def tracking_from_records(
     forward = (t >= settle) & (t < n_f)
     backward = t >= n_f + settle
     terminated = np.asarray(rec["terminated"], bool)
-    last = np.where(terminated.any(axis=1), terminated.argmax(axis=1), terminated.shape[1] - 1)
     commanded = P.commanded_backward_distance(rec["cmd_vx"], n_f, sched.dt)
-    seen = P.seen_backward_travel(rec["x"], n_f, end=last)
-    fell_forward = terminated[:, :n_f].any(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        fraction = np.where(fell_forward | (commanded <= 0), np.nan, seen / commanded)
+    seen = P.seen_backward_travel(rec["x"], n_f, end=_trial_end(terminated))
+    fraction = _backward_fraction(seen, commanded, terminated[:, :n_f].any(axis=1))
     return Tracking(
         protocol,
         settle_s,
@@ -448,7 +458,7 @@ def tracking_from_records(
         phase_mean(short, forward),
         phase_mean(short, backward),
         fraction,
-        P.success(rec["terminated"], rec["x"], rec["cmd_vx"], n_f, sched.dt),
+        P.success(terminated, rec["x"], rec["cmd_vx"], n_f, sched.dt),
     )
 
 
