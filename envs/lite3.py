@@ -39,16 +39,27 @@ from envs.terrain import (
 )
 
 COLLISION_MODES: tuple[str, ...] = ("feet", "feet_shanks", "all")
-# Termination causes recorded in info["termination_cause"] (0 while the episode runs).
-CAUSE_NONE, CAUSE_BODY_CONTACT, CAUSE_ORIENTATION, CAUSE_FALL, CAUSE_TIMEOUT, CAUSE_NONFINITE = (
-    0,
-    1,
-    2,
-    3,
-    4,
-    5,
+# Termination causes recorded in info["termination_cause"] (0 while the episode runs). A torso
+# and a thigh on the ground are told apart (thigh_contact, appended so that the older codes keep
+# their numbers), so an evaluation says which of the two ends the walk back.
+(
+    CAUSE_NONE,
+    CAUSE_TORSO_CONTACT,
+    CAUSE_ORIENTATION,
+    CAUSE_FALL,
+    CAUSE_TIMEOUT,
+    CAUSE_NONFINITE,
+    CAUSE_THIGH_CONTACT,
+) = range(7)
+CAUSES: tuple[str, ...] = (
+    "none",
+    "torso_contact",
+    "orientation",
+    "fall",
+    "timeout",
+    "nonfinite",
+    "thigh_contact",
 )
-CAUSES: tuple[str, ...] = ("none", "body_contact", "orientation", "fall", "timeout", "nonfinite")
 
 
 def _range(cls: str, name: str, lo_hi: tuple[float, float], lo_bound: float = 0.0) -> None:
@@ -353,15 +364,22 @@ def episode_end(
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(terminated, truncated, cause) [] from one step's checks (bool [], thigh_hit [4]).
 
-    Body contact is the torso, or a thigh when `thigh_terminates`; a termination outranks the
-    time-out it coincides with (truncated only for a pure time-out, which PPO bootstraps); cause
-    is the first of non-finite, body contact, orientation, fall, time-out (CAUSE_*).
+    A thigh ends it only when `thigh_terminates`; a termination outranks the time-out it
+    coincides with (truncated only for a pure time-out, which PPO bootstraps); cause is the first
+    of non-finite, torso contact, thigh contact, orientation, fall, time-out (CAUSE_*).
     """
-    body = torso_hit | (thigh_terminates & jnp.any(thigh_hit))
-    terminated = body | tilted | fallen | ~finite
+    thigh = thigh_terminates & jnp.any(thigh_hit)
+    terminated = torso_hit | thigh | tilted | fallen | ~finite
     cause = jnp.select(
-        [~finite, body, tilted, fallen, timeout],
-        [CAUSE_NONFINITE, CAUSE_BODY_CONTACT, CAUSE_ORIENTATION, CAUSE_FALL, CAUSE_TIMEOUT],
+        [~finite, torso_hit, thigh, tilted, fallen, timeout],
+        [
+            CAUSE_NONFINITE,
+            CAUSE_TORSO_CONTACT,
+            CAUSE_THIGH_CONTACT,
+            CAUSE_ORIENTATION,
+            CAUSE_FALL,
+            CAUSE_TIMEOUT,
+        ],
         CAUSE_NONE,
     ).astype(jnp.int32)
     return terminated, timeout & ~terminated, cause

@@ -58,6 +58,7 @@ RESUMABLE_FIELDS = (
     "run.time_budget_min",
     "run.init_from",
     "run.init_optimizer",
+    "run.init_curriculum",
     "ppo.log_gradient_split",  # a metric only: the update's arithmetic is the same either way
 )
 

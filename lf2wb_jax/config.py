@@ -58,12 +58,16 @@ class RunConfig:
     time_budget_min: float | None = None
     # Warm start (a fresh run only): parameters and observation statistics from this run dir /
     # checkpoint dir (full or compact), whose config may differ (a staged schedule); the
-    # curriculum and iteration count start afresh.
+    # iteration count starts afresh, and the curriculum too unless init_curriculum.
     init_from: str | None = None
     # With init_from: also the source's Adam moments and adaptive learning rate (as rsl_rl's
     # load(load_optimizer=True)). A fresh Adam's first steps move every parameter by about the
     # full rate, which jolts a trained policy (and, through its latent, the estimator's output).
     init_optimizer: bool = True
+    # With init_from: start every env on the source's curriculum lane (level, terrain type, from
+    # its compact checkpoint) instead of the initial levels, so a staged arm measures its config
+    # change from where the lineage stood rather than after a climb back up the curriculum.
+    init_curriculum: bool = False
 
     def __post_init__(self) -> None:
         if self.env_name not in env_registry.names():
@@ -82,6 +86,8 @@ class RunConfig:
             )
         if self.num_devices is not None and self.num_devices < 1:
             raise ValueError(f"run.num_devices must be >= 1 or None, got {self.num_devices!r}")
+        if self.init_curriculum and self.init_from is None:
+            raise ValueError("run.init_curriculum needs run.init_from (the run to take lanes from)")
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
     python -m lf2wb_jax.evaluate RUN_DIR [RUN_DIR ...] [--protocols P1,P3] [--deltas 0.2,0.8]
         [--trials N] [--p5-backward-s 20] [--durations P1=2,2] [--out-dir D]
-        [--zero-memory-at-switch] [--tracking [--tracking-settle-s 1]]
+        [--zero-memory-at-switch] [--tracking [--tracking-settle-s 1]] [--thigh-contact-continues]
 
 For every protocol (forward s -> backward s) and difficulty delta, N trials (default: enough that
 every cell's 95% Wilson interval is within +-5 points) run the trained policy in the env built
@@ -81,6 +81,10 @@ class EvalConfig:
     # Also run `trials` trials of each protocol on flat lanes and report velocity tracking.
     tracking: bool = False
     tracking_settle_s: float = 1.0  # s at the start of each phase left out of the tracking error
+    # False (`--thigh-contact-continues`) is a diagnostic: a thigh touching the ground no longer
+    # ends a trial, so success then allows thigh contacts (the reports say so). It tells how many
+    # trials a thigh alone ends, which training (no thigh terminations) does not see.
+    thigh_contact_ends: bool = True
 
     def __post_init__(self) -> None:
         for name in ("trials", "lanes_per_delta", "batch"):
@@ -142,7 +146,15 @@ class EvalConfig:
 def eval_env_config(env_cfg: Any, protocol: P.Protocol, cfg: EvalConfig) -> Any:
     """The run's env config with the protocol's schedule and one level per delta of eval lanes."""
     types = tuple(cfg.terrain_types[i % len(cfg.terrain_types)] for i in range(cfg.lanes_per_delta))
-    return P.protocol_env_config(env_cfg, protocol, cfg.deltas, types, cfg.seed)
+    return _thigh_rule(P.protocol_env_config(env_cfg, protocol, cfg.deltas, types, cfg.seed), cfg)
+
+
+def _thigh_rule(env_cfg: Any, cfg: EvalConfig) -> Any:
+    """A protocol's env config with thigh contacts not ending a trial where `cfg` says so."""
+    if cfg.thigh_contact_ends:
+        return env_cfg
+    episode = dataclasses.replace(env_cfg.episode, thigh_contact_terminates=False)
+    return dataclasses.replace(env_cfg, episode=episode)
 
 
 def _trial_step(env: Any, pol: Any, fresh: Any, zero_at: jax.Array) -> Callable:
@@ -641,7 +653,8 @@ def evaluate_tracking(
     out: list[Tracking] = []
     lanes = np.zeros(cfg.trials, np.int64)
     for pi, protocol in enumerate(cfg.protocol_list()):
-        env_cfg = P.protocol_env_config(policy.config.env, protocol, (0.0,), ("flat",), cfg.seed)
+        flat = P.protocol_env_config(policy.config.env, protocol, (0.0,), ("flat",), cfg.seed)
+        env_cfg = _thigh_rule(flat, cfg)
         env = make_env(policy.config.run.env_name, env_cfg)
         sched = protocol.schedule(env.dt)
         rollout = runner.compile(env, sched.total_steps, f"{protocol.label} on flat lanes")
@@ -785,7 +798,13 @@ def write_tables(
         f"{note}Device: {device}. Protocols: {labels}. {rows[0][1][0].n} trials per cell, seed {cfg.seed}; "
         "success = no termination and backward travel over the ground of the forward walk >= 90% "
         "of the commanded distance. "
-        "Cells: success % [95% Wilson interval].\n",
+        + (
+            ""
+            if cfg.thigh_contact_ends
+            else "Thigh contacts do not end a trial here (--thigh-contact-continues, a "
+            "diagnostic): success allows them. "
+        )
+        + "Cells: success % [95% Wilson interval].\n",
         paper_table(rows, _fmt_rate),
         "\nBackward-phase body/leg collisions with the terrain (% of trials):\n",
         paper_table(rows, lambda c: f"{c.collision_rate():.1f}"),
@@ -1040,6 +1059,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
         help="seconds at the start of each phase left out of the tracking error (default 1)",
     )
     ap.add_argument(
+        "--thigh-contact-continues",
+        action="store_true",
+        help="a diagnostic: a thigh touching the ground does not end a trial (training's rule), "
+        "so success allows thigh contacts; says how many trials a thigh alone ends",
+    )
+    ap.add_argument(
         "--out-dir",
         type=Path,
         default=None,
@@ -1103,6 +1128,7 @@ def _config_from_args(args: argparse.Namespace) -> EvalConfig:
         "durations": tuple(durations),
         "zero_memory_at_switch": args.zero_memory_at_switch,
         "tracking": args.tracking,
+        "thigh_contact_ends": not args.thigh_contact_continues,
     }
     if args.deltas is not None:
         kw["deltas"] = P.parse_deltas(args.deltas)

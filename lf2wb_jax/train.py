@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs.lite3 import ControlConfig
 from lf2wb_jax import action_map, ppo
@@ -443,7 +444,10 @@ def train(
 
     key = jax.random.PRNGKey(cfg.run.seed)
     if not points:
-        state = trainer.init(key)
+        lanes = None
+        if cfg.run.init_from is not None and cfg.run.init_curriculum:
+            lanes = source_lanes(Path(cfg.run.init_from), cfg)  # refused before any compile
+        state = trainer.init(key) if lanes is None else init_on_lanes(trainer, key, lanes)
         start = 0
         if main:  # a fresh run has no history unless warm-started (below)
             (run_dir / HISTORY_FILE).unlink(missing_ok=True)
@@ -454,6 +458,7 @@ def train(
             state, source_dir, source_step, carried = warm
             if main:
                 _record_history(run_dir, source_dir, source_step)
+                carried += () if lanes is None else ("curriculum lanes",)
                 names = ", ".join(c for c in carried if c != REMAPPED)
                 print(f"initialised {names} from {cfg.run.init_from}")
                 if REMAPPED in carried:
@@ -670,6 +675,66 @@ def _state_target(trainer: Trainer, key: jax.Array) -> ppo.TrainState:
     )
 
 
+def init_on_lanes(
+    trainer: Trainer,
+    key: jax.Array,
+    lanes: tuple[jax.Array, jax.Array] | None,
+    target: ppo.TrainState | None = None,
+) -> ppo.TrainState:
+    """A fresh TrainState whose envs start on `lanes` (level [N], terrain type [N]; None: the
+    initial distribution), laid out as `target` (this mesh's abstract state, built if None)."""
+    target = _state_target(trainer, key) if target is None else target
+    init = jax.jit(
+        functools.partial(ppo.init_state, trainer.cfg.ppo, trainer.env, trainer.nets),
+        out_shardings=jax.tree.map(lambda t: t.sharding, target),
+    )
+    return init(key, lanes)
+
+
+def source_lanes(source: Path, cfg: TrainConfig) -> tuple[jax.Array, jax.Array]:
+    """The curriculum lanes (level [N], terrain type [N], int32) of the compact checkpoint that
+    `source` (a run dir or checkpoint) resolves to, for `--run.init-curriculum`.
+
+    Refused, naming the field, where they would not mean the same lanes in `cfg`: another
+    number of envs, levels, terrain types or level difficulties.
+    """
+    origin = f"--run.init-curriculum from {source}"
+    source_cfg, _, directory, step = _read_policy(source, None)
+    compact_dir = _compact_dir(directory, step)
+    if compact_dir is None:
+        raise FileNotFoundError(
+            f"{origin}: no compact checkpoint of step {step} (it holds the curriculum lanes)"
+        )
+    tree = ckpt.restore_compact(compact_dir, None, step=step)[0]
+    if "curriculum" not in tree:
+        raise ValueError(f"{origin}: its checkpoint of step {step} holds no curriculum lanes")
+    mine, theirs = cfg.env.terrain, source_cfg.env.terrain
+    for name in ("num_levels", "terrain_types", "level_deltas"):
+        if getattr(mine, name) != getattr(theirs, name):
+            raise ValueError(
+                f"{origin}: env.terrain.{name} is {getattr(theirs, name)!r} there, "
+                f"{getattr(mine, name)!r} here, so its lanes are other terrain"
+            )
+    level = np.asarray(tree["curriculum"]["level"], np.int32)
+    terrain_type = np.asarray(tree["curriculum"]["terrain_type"], np.int32)
+    if level.shape != (cfg.ppo.num_envs,):
+        raise ValueError(
+            f"{origin}: it has lanes for {level.shape[0]} envs, ppo.num_envs is {cfg.ppo.num_envs}"
+        )
+    return jnp.asarray(level), jnp.asarray(terrain_type)
+
+
+def _compact_dir(directory: Path, step: int) -> Path | None:
+    """The directory holding checkpoint `step`'s compact item: `directory` itself, or the run's
+    compact/ beside a full checkpoint's checkpoints/; None if neither has one."""
+    if ckpt.has_item(directory, step, ckpt.COMPACT_ITEM):
+        return directory
+    beside = directory.parent / COMPACT_DIR
+    if beside.is_dir() and ckpt.has_item(beside, step, ckpt.COMPACT_ITEM):
+        return beside
+    return None
+
+
 def _restore_compact(
     trainer: Trainer, cfg: TrainConfig, key: jax.Array, point: ResumePoint
 ) -> tuple[ppo.TrainState, int]:
@@ -683,12 +748,7 @@ def _restore_compact(
     lanes = None
     if "curriculum" in tree:
         lanes = (tree["curriculum"]["level"], tree["curriculum"]["terrain_type"])
-    shardings = jax.tree.map(lambda t: t.sharding, target)
-    init = jax.jit(
-        functools.partial(ppo.init_state, cfg.ppo, trainer.env, trainer.nets),
-        out_shardings=shardings,
-    )
-    fresh = init(env_key, lanes)
+    fresh = init_on_lanes(trainer, env_key, lanes, target)
     state = fresh._replace(
         params=tree["params"],
         opt_state=tree["opt_state"],
@@ -847,17 +907,15 @@ def _warm_optimizer(
     They are read from its compact item (a full checkpoint's run has one of the same step
     beside it); without one the optimiser stays fresh, said in one line on stderr.
     """
-    compact_dir = directory
-    if not ckpt.has_item(directory, step, ckpt.COMPACT_ITEM):
-        compact_dir = directory.parent / COMPACT_DIR
-        if not (compact_dir.is_dir() and ckpt.has_item(compact_dir, step, ckpt.COMPACT_ITEM)):
-            print(
-                f"--init-from {origin}: no compact checkpoint of step {step}, so the optimiser "
-                "starts fresh",
-                file=sys.stderr,
-                flush=True,
-            )
-            return state, ()
+    compact_dir = _compact_dir(directory, step)
+    if compact_dir is None:
+        print(
+            f"--init-from {origin}: no compact checkpoint of step {step}, so the optimiser "
+            "starts fresh",
+            file=sys.stderr,
+            flush=True,
+        )
+        return state, ()
     tree = ckpt.restore_compact(compact_dir, None, step=step)[0]
     try:
         opt_state = _match_tree(state.opt_state, tree["opt_state"], "opt_state", origin)

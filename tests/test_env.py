@@ -401,7 +401,7 @@ def test_termination_and_truncation_on_crafted_states(tiny_env_batch, fresh):
     causes = np.asarray(out.info["termination_cause"])
     np.testing.assert_array_equal(
         causes,
-        [lite3.CAUSE_BODY_CONTACT, lite3.CAUSE_FALL, lite3.CAUSE_ORIENTATION, lite3.CAUSE_TIMEOUT],
+        [lite3.CAUSE_TORSO_CONTACT, lite3.CAUSE_FALL, lite3.CAUSE_ORIENTATION, lite3.CAUSE_TIMEOUT],
     )
     np.testing.assert_array_equal(np.asarray(out.metrics["termination_cause"]), causes)
     term = np.asarray(out.metrics["reward/termination"])

@@ -83,8 +83,10 @@ def test_episode_end_thigh_rule_causes_and_truncation():
     C = lite3
     assert end() == (0, 0, C.CAUSE_NONE)
     assert end(thighs=thigh) == (0, 0, C.CAUSE_NONE)  # training: a thigh only costs reward
-    assert end(thighs=thigh, thigh_terminates=True) == (1, 0, C.CAUSE_BODY_CONTACT)
-    assert end(torso=t) == (1, 0, C.CAUSE_BODY_CONTACT)
+    assert end(thighs=thigh, thigh_terminates=True) == (1, 0, C.CAUSE_THIGH_CONTACT)
+    assert end(torso=t) == (1, 0, C.CAUSE_TORSO_CONTACT)
+    # A torso outranks a thigh touching down on the same step.
+    assert end(torso=t, thighs=thigh, thigh_terminates=True) == (1, 0, C.CAUSE_TORSO_CONTACT)
     assert end(timeout=t) == (0, 1, C.CAUSE_TIMEOUT)  # a pure time-out is a truncation
     # A termination on the last step outranks the time-out, and the causes keep their order.
     assert end(tilted=t, timeout=t) == (1, 0, C.CAUSE_ORIENTATION)

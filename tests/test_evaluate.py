@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import os
 from pathlib import Path
 from types import SimpleNamespace
@@ -547,6 +548,33 @@ def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(
     E.main(quick)
     assert not (run / "eval" / "evaluation_tracking.csv").exists()
     assert next(csv.DictReader((run / "eval" / "evaluation.csv").open()))["trials"] == "2"
+
+
+def test_thigh_contact_continues_reaches_every_env_and_the_report(
+    tiny_run_dir, tmp_path, monkeypatch
+):
+    """--thigh-contact-continues (a diagnostic) builds every env of the evaluation, cells and
+    flat lanes alike, with thigh contacts not ending a trial, and the report says so; without
+    it every env ends a trial on a thigh, as the protocols define success."""
+    made = []
+
+    def make(name, config):
+        if config.command.t_forward == 0.2:  # the protocol's envs, not the run's own
+            made.append(config.episode.thigh_contact_terminates)
+        return CraftedEnv(config, (0.8, 0.6))
+
+    monkeypatch.setattr(E.registry, "make", make)
+    args = [str(tiny_run_dir), "--protocols", "P1", "--durations", "P1=0.2,0.2", "--deltas",
+            "0.2", "--trials", "2", "--lanes-per-delta", "2", "--batch", "2", "--tracking",
+            "--tracking-settle-s", "0.04"]  # fmt: skip
+    paths = E.main([*args, "--out-dir", str(tmp_path / "strict")])
+    assert made == [True, True] and "Thigh contacts do not end" not in paths["markdown"].read_text()
+    made.clear()
+    paths = E.main([*args, "--thigh-contact-continues", "--out-dir", str(tmp_path / "loose")])
+    assert made == [False, False]
+    assert "Thigh contacts do not end a trial here" in paths["markdown"].read_text()
+    saved = json.loads((tmp_path / "loose" / "eval_config.json").read_text())
+    assert saved["thigh_contact_ends"] is False
 
 
 def test_a_large_job_on_a_cpu_suggests_smaller_options():

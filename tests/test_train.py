@@ -557,6 +557,55 @@ def test_compact_restore_restarts_envs_on_their_saved_lanes(tiny_trainer, tmp_pa
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
+def test_init_curriculum_starts_the_envs_on_the_source_lanes(tiny_trainer, tmp_path):
+    """--run.init-curriculum: the lanes of the source's compact checkpoint (not the initial
+    levels) come back as the fresh run's lanes; lanes of other terrain are refused by name."""
+    from lf2wb_jax.train import COMPACT_DIR, compact_tree, init_on_lanes, source_lanes
+
+    cfg = tiny_trainer.cfg
+    key = jax.random.PRNGKey(0)
+    n, terrain = cfg.ppo.num_envs, cfg.env.terrain
+    levels = (np.arange(n, dtype=np.int32) * 3 + 1) % terrain.num_levels
+    types = (np.arange(n, dtype=np.int32) + 2) % terrain.num_types
+    tree = compact_tree(tiny_trainer.init(key))
+    tree["curriculum"] = {"level": levels, "terrain_type": types}
+    manager = ckpt.open_manager(tmp_path / COMPACT_DIR)
+    ckpt.save_compact(manager, 5, tree, C.to_dict(cfg))
+    manager.wait_until_finished()
+    manager.close()
+    lanes = source_lanes(tmp_path, cfg)
+    np.testing.assert_array_equal(lanes[0], levels)
+    np.testing.assert_array_equal(lanes[1], types)
+    fresh = tiny_trainer.init(key).env_state.info["curriculum"]["level"]
+    assert not np.array_equal(fresh, levels)  # the initial levels are not those lanes
+    info = init_on_lanes(tiny_trainer, key, lanes).env_state.info
+    np.testing.assert_array_equal(info["curriculum"]["level"], levels)
+    np.testing.assert_array_equal(info["curriculum"]["terrain_type"], types)
+    harder = tuple(min(1.0, d + 0.1) for d in terrain.level_deltas)
+    other = C.apply_overrides(cfg, {"env.terrain.level_deltas": harder})
+    with pytest.raises(ValueError, match=r"env\.terrain\.level_deltas"):
+        source_lanes(tmp_path, other)
+    more = C.apply_overrides(cfg, {"ppo.num_envs": 2 * n})
+    with pytest.raises(ValueError, match=rf"lanes for {n} envs, ppo\.num_envs is {2 * n}"):
+        source_lanes(tmp_path, more)
+
+
+def test_init_curriculum_needs_init_from_and_a_curriculum(fake_trainer, tmp_path):
+    """Without --init-from the flag is refused at config time; from a run whose env has no
+    curriculum (the fake env) it is refused before the run compiles or trains."""
+    with pytest.raises(ValueError, match="run.init_curriculum needs run.init_from"):
+        fake_train_config(tmp_path / "x", **{"run.init_curriculum": True})
+    source = train(fake_train_config(tmp_path / "a", **{"run.iterations": 1}), trainer=fake_trainer)
+    staged = fake_train_config(
+        tmp_path / "b",
+        **{"run.iterations": 1, "run.init_from": str(source), "run.init_curriculum": True},
+    )
+    with pytest.raises(ValueError, match="holds no curriculum lanes"):
+        train(staged, trainer=fake_trainer)
+    assert not (tmp_path / "b" / COMPACT_DIR).exists()
+
+
 def test_policy_loads_from_a_relative_compact_only_run_dir(fake_trainer, tmp_path, monkeypatch):
     """`python -m lf2wb_jax.evaluate pretrained/deltanet`: a relative path, compact/ only."""
     import shutil

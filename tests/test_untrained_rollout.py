@@ -7,7 +7,7 @@ import pytest
 
 from benchmarks.untrained_rollout import parse_variant, summarise
 from envs import rewards
-from envs.lite3 import CAUSE_BODY_CONTACT, CAUSE_ORIENTATION
+from envs.lite3 import CAUSE_ORIENTATION, CAUSE_TORSO_CONTACT
 
 
 def test_parse_variant_reads_json_values_tuples_and_strings():
@@ -29,7 +29,7 @@ def test_summary_counts_first_episodes_causes_and_clipped_alive_steps():
     o = {k: np.zeros((steps, n)) for k in rewards.TERMS}
     o["done"] = np.zeros((steps, n), bool)
     o["cause"] = np.zeros((steps, n), int)
-    o["done"][1, 0], o["cause"][1, 0] = True, CAUSE_BODY_CONTACT  # env 0 ends at step 2
+    o["done"][1, 0], o["cause"][1, 0] = True, CAUSE_TORSO_CONTACT  # env 0 ends at step 2
     o["done"][3, 1], o["cause"][3, 1] = True, CAUSE_ORIENTATION  # env 1 at step 4; env 2 never
     o["alive"] = np.ones((steps, n), bool)
     o["alive"][2:, 0] = False
@@ -45,7 +45,7 @@ def test_summary_counts_first_episodes_causes_and_clipped_alive_steps():
     s = summarise(o, steps)
     assert s["length"] == pytest.approx((2 + 4 + 5) / 3)
     assert s["ended"] == "2/3"
-    assert s["causes"] == "body_contact 1, orientation 1"
+    assert s["causes"] == "orientation 1, torso_contact 1"
     assert s["clipped"] == pytest.approx(3 / 11)
     assert s["reward"] == pytest.approx(8 * 0.01 / 11)
     assert s["worst"].startswith("dof_acc -0.0020")
