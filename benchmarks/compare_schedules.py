@@ -74,10 +74,14 @@ def schedule(config: dict) -> dict[str, float]:
 
 
 # Shown in their own columns, or bookkeeping: the fields a resume may change, but the warm
-# start's source and whether it took the optimiser, which change what a run learns (as
-# run.seed does; they are listed).
+# start's source and whether it took the optimiser and the curriculum lanes, which change what a
+# run learns (as run.seed does; they are listed).
 _SHOWN = {"ppo.num_envs", "ppo.window_length", "ppo.num_epochs", "ppo.num_minibatches"}
-_BOOKKEEPING = set(RESUMABLE_FIELDS) - {"run.init_from", "run.init_optimizer"}
+_BOOKKEEPING = set(RESUMABLE_FIELDS) - {
+    "run.init_from",
+    "run.init_optimizer",
+    "run.init_curriculum",
+}
 
 
 def differing_fields(configs: dict[Path, dict]) -> dict[Path, str]:

@@ -345,7 +345,16 @@ def _resume_base(run_dir: str, preset: str | None) -> tuple[TrainConfig, str | N
     fresh = RunConfig()
     once = {
         f"run.{name}": getattr(fresh, name)
-        for name in ("time_budget_min", "init_from", "progress", "distributed", "num_devices")
+        # init_curriculum before init_from: each override is checked on its own, and the flag
+        # without its source is refused
+        for name in (
+            "time_budget_min",
+            "init_curriculum",
+            "init_from",
+            "progress",
+            "distributed",
+            "num_devices",
+        )
     }
     return apply_overrides(stored, once), stored_preset or preset
 

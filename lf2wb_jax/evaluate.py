@@ -985,6 +985,11 @@ def _plan_lines(
         lines.append(f"  results of {run} go to {out}/ (evaluation.md, .csv, ...)")
     if comparison is not None:
         lines.append(f"  the runs side by side go to {comparison}/ (comparison.md, .csv, ...)")
+    if not cfg.thigh_contact_ends:
+        lines.append(
+            "  a diagnostic: thigh contacts do not end a trial (--thigh-contact-continues), so "
+            "success allows them; pass --out-dir to keep the standard evaluation's files"
+        )
     if jax.devices()[0].platform == "cpu" and cfg.planned_env_steps() > CPU_HINT_ENV_STEPS:
         lines.append(
             "  on a CPU this takes a long time; for a first look pass fewer trials, protocols "

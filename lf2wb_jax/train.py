@@ -678,20 +678,23 @@ def _state_target(trainer: Trainer, key: jax.Array) -> ppo.TrainState:
 def init_on_lanes(
     trainer: Trainer,
     key: jax.Array,
-    lanes: tuple[jax.Array, jax.Array] | None,
+    lanes: tuple[jax.Array | np.ndarray, jax.Array | np.ndarray] | None,
     target: ppo.TrainState | None = None,
 ) -> ppo.TrainState:
     """A fresh TrainState whose envs start on `lanes` (level [N], terrain type [N]; None: the
     initial distribution), laid out as `target` (this mesh's abstract state, built if None)."""
     target = _state_target(trainer, key) if target is None else target
+    if lanes is not None:  # laid out as the state's own lanes (a global array on every process)
+        where = target.env_state.info["curriculum"]["level"].sharding
+        lanes = tuple(jax.device_put(x, where) for x in lanes)
     init = jax.jit(
         functools.partial(ppo.init_state, trainer.cfg.ppo, trainer.env, trainer.nets),
         out_shardings=jax.tree.map(lambda t: t.sharding, target),
     )
-    return init(key, lanes)
+    return init.lower(key, lanes).compile(trainer.compiler_options)(key, lanes)
 
 
-def source_lanes(source: Path, cfg: TrainConfig) -> tuple[jax.Array, jax.Array]:
+def source_lanes(source: Path, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
     """The curriculum lanes (level [N], terrain type [N], int32) of the compact checkpoint that
     `source` (a run dir or checkpoint) resolves to, for `--run.init-curriculum`.
 
@@ -721,7 +724,7 @@ def source_lanes(source: Path, cfg: TrainConfig) -> tuple[jax.Array, jax.Array]:
         raise ValueError(
             f"{origin}: it has lanes for {level.shape[0]} envs, ppo.num_envs is {cfg.ppo.num_envs}"
         )
-    return jnp.asarray(level), jnp.asarray(terrain_type)
+    return level, terrain_type
 
 
 def _compact_dir(directory: Path, step: int) -> Path | None:

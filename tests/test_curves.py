@@ -147,3 +147,21 @@ def test_level_panel_adds_each_terrain_type_for_one_run(tmp_path, monkeypatch):
     np.testing.assert_array_equal(gaps, [np.nan, np.nan, 0.5, 0.5, 0.5])
     curves.plot_curves({"a": rows, "b": typed}, tmp_path / "two.png")
     assert len(saved["two.png"]) == 2  # the two runs' means
+
+
+def test_the_arms_table_names_what_changes_learning_not_bookkeeping():
+    """compare_schedules.differing_fields: a warm start's curriculum lanes and optimiser are
+    what an arm compares (listed); its time budget and progress bar are not (left out)."""
+    from benchmarks.compare_schedules import differing_fields
+    from lf2wb_jax import config as C
+
+    base = C.to_dict(C.tiny_config())
+    lanes = C.to_dict(
+        C.apply_overrides(
+            C.tiny_config(),
+            {"run.init_from": "src", "run.init_curriculum": True, "run.time_budget_min": 5.0},
+        )
+    )
+    cells = differing_fields({Path("a"): base, Path("b"): lanes})
+    assert cells[Path("b")] == "run.init_curriculum=True, run.init_from=src"
+    assert cells[Path("a")] == "run.init_curriculum=False, run.init_from=None"

@@ -551,7 +551,7 @@ def test_main_reports_the_ablation_and_tracking_and_says_what_it_does(
 
 
 def test_thigh_contact_continues_reaches_every_env_and_the_report(
-    tiny_run_dir, tmp_path, monkeypatch
+    tiny_run_dir, tmp_path, monkeypatch, capsys
 ):
     """--thigh-contact-continues (a diagnostic) builds every env of the evaluation, cells and
     flat lanes alike, with thigh contacts not ending a trial, and the report says so; without
@@ -573,6 +573,8 @@ def test_thigh_contact_continues_reaches_every_env_and_the_report(
     paths = E.main([*args, "--thigh-contact-continues", "--out-dir", str(tmp_path / "loose")])
     assert made == [False, False]
     assert "Thigh contacts do not end a trial here" in paths["markdown"].read_text()
+    out = capsys.readouterr().out  # said once, before the work, in the plan
+    assert out.count("a diagnostic: thigh contacts do not end a trial") == 1
     saved = json.loads((tmp_path / "loose" / "eval_config.json").read_text())
     assert saved["thigh_contact_ends"] is False
 

@@ -591,6 +591,19 @@ def test_init_curriculum_starts_the_envs_on_the_source_lanes(tiny_trainer, tmp_p
         source_lanes(tmp_path, more)
 
 
+def test_a_run_warm_started_on_its_source_lanes_resumes_from_the_command_line(tmp_path):
+    """--resume of a run started with --init-from and --run.init-curriculum: both belong to the
+    first call only, so the resume's defaults drop both (the flag alone would be refused)."""
+    started = C.make_config(
+        "tiny",
+        run_dir=str(tmp_path),
+        overrides={"run.init_from": "runs/src", "run.init_curriculum": True},
+    )
+    C.save_config(started, tmp_path / "config.json", preset="tiny")
+    cfg, _ = C.parse_args(["--run-dir", str(tmp_path), "--resume"])
+    assert cfg.run.resume and cfg.run.init_from is None and not cfg.run.init_curriculum
+
+
 def test_init_curriculum_needs_init_from_and_a_curriculum(fake_trainer, tmp_path):
     """Without --init-from the flag is refused at config time; from a run whose env has no
     curriculum (the fake env) it is refused before the run compiles or trains."""
