@@ -988,7 +988,7 @@ def _plan_lines(
     if not cfg.thigh_contact_ends:
         lines.append(
             "  a diagnostic: thigh contacts do not end a trial (--thigh-contact-continues), so "
-            "success allows them; pass --out-dir to keep the standard evaluation's files"
+            "success allows them"
         )
     if jax.devices()[0].platform == "cpu" and cfg.planned_env_steps() > CPU_HINT_ENV_STEPS:
         lines.append(
