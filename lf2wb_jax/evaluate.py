@@ -698,12 +698,18 @@ def paired_survival(cell: Cell) -> tuple[int, int, float]:
     travel bar: it counts the falls the memory prevents, which a more careful, slower walk back
     can hide from the success rate (session 27: 33 against 16 trials, p = 0.021, on the H100
     at step 353 of the lineage, where the successes were 4 against 8)."""
+    return _discordant(*_survivors(cell)[1:])
+
+
+def _survivors(cell: Cell) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(reached the switch, survived the walk back with the memory, with it zeroed), bool [N]
+    each, of a cell with its ablation."""
     if cell.zeroed is None:
         raise ValueError("paired_survival: the cell has no memory-zeroed arm")
     reached = ~np.asarray(cell.fell_forward, bool)  # the same in both arms: one forward walk
     kept = reached & ~np.asarray(cell.fell_backward, bool)
     zeroed = reached & ~np.asarray(cell.zeroed.fell_backward, bool)
-    return _discordant(kept, zeroed)
+    return reached, kept, zeroed
 
 
 def _discordant(kept: np.ndarray, zeroed: np.ndarray) -> tuple[int, int, float]:
@@ -722,9 +728,7 @@ def _fmt_paired(cell: Cell) -> str:
 
 def _fmt_survival(cell: Cell) -> str:
     a, b, p = paired_survival(cell)
-    reached = int(np.sum(~np.asarray(cell.fell_forward, bool)))
-    kept = reached - int(np.sum(cell.fell_backward))
-    zeroed = reached - int(np.sum(cell.zeroed.fell_backward))
+    reached, kept, zeroed = (int(np.sum(m)) for m in _survivors(cell))
     return f"{kept} / {zeroed} of {reached}; {a} / {b} (p = {p:.2g})"
 
 
