@@ -16,7 +16,7 @@
 # the CPU sizes (a smoke test of this script; nothing is written to docs/ then).
 # MEMORY_GPU_PARTS names the parts to run (default "notebook01 estimator notebook02"; "probe",
 # only when named, times the benchmark's training step into OUT_DIR/bench_memory_train.md, and
-# MEMORY_GPU_SEED_BATCHING=map runs the notebooks' seeds one after another in it); a call
+# MEMORY_GPU_SEED_BATCHING=vmap vmaps the notebooks' seeds, 13x slower there); a call
 # without notebook01 keeps its raw outputs, which notebook 02 reuses (benchmarks/gpu_combo.sh runs
 # the notebooks beside training and the timing part alone afterwards). MEMORY_GPU_NB01_S raises
 # notebook 01's own limit (360 s) where it shares the GPU.
@@ -33,12 +33,19 @@ for part in $PARTS; do
     ;;
   esac
 done
-SEED_BATCHING=${MEMORY_GPU_SEED_BATCHING:-${LF2WB_SEED_BATCHING:-vmap}}
+SEED_BATCHING=${MEMORY_GPU_SEED_BATCHING:-${LF2WB_SEED_BATCHING:-map}}
 case $SEED_BATCHING in vmap | map) ;; *)
   echo "MEMORY_GPU_SEED_BATCHING: unknown layout '$SEED_BATCHING' (vmap, map)" >&2
   exit 2
   ;;
 esac
+# The carried wheels (MuJoCo, MJX, brax) into /tmp/site, as gpu_train.sh installs them: the probe
+# and the notebooks render with the env's sensor code, and session 29's probe, run on a machine
+# whose /tmp/site had not been put on the path, failed at `import mujoco`. A no-op where they
+# import already (a CPU checkout with the project installed).
+source "$(dirname "$0")/wheels.sh"
+ensure_wheels || exit 1
+export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
 mkdir -p "$OUT"
 OUT=$(cd "$OUT" && pwd)
 RAW=runs/memory_gpu # raw outputs, inside the repository so the tar carries repo-relative paths
@@ -86,8 +93,9 @@ step probe 240 python benchmarks/bench_memory_train.py --size "$SIZE" --windows 
 #    did not finish DeltaNet's training (the first of five backbones) in 360 s on session 25's
 #    H100: run the probe first.
 step notebook01 "${MEMORY_GPU_NB01_S:-360}" python notebooks/01_backbones_terrain_memory.py
-# 2. fwd+bwd time and memory per backbone, Transformer-XL over horizons 80-640: ~0.9 min (1.2).
-step estimator 120 python benchmarks/bench_estimator.py --size "$SIZE" --part train --out "$EST_TABLE"
+# 2. fwd+bwd time and memory per backbone, Transformer-XL over horizons 80-640: 120 s reached the
+#    second horizon row on session 29's H200 (five rows, then W = 80 and 160), so 240.
+step estimator 240 python benchmarks/bench_estimator.py --size "$SIZE" --part train --out "$EST_TABLE"
 # 3. Forgetting and overload (10-60 s forward), reusing notebook 01's estimators: ~0.5 min (0.6).
 step notebook02 120 python notebooks/02_forgetting_and_overload.py
 

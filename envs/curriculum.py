@@ -2,7 +2,7 @@
 
 Each environment owns a lane (level, terrain type). When its episode ends it moves one level up
 if it covered most of both the commanded forward and backward distance and was not terminated
-(no fall, no body contact, no tip-over), one level down if either phase covered little, and stays
+(no fall, no body contact, no tip-over; optionally no thigh on the ground), one level down if either phase covered little, and stays
 otherwise. Environments that solve the top level
 are sent to a uniformly random level, so the hardest lanes never hold the whole population.
 The type column never changes (types are spread evenly over environments at init).
@@ -28,6 +28,11 @@ class CurriculumConfig:
     # that walks forward well but cannot come back has not mastered the lane.
     demote_threshold: float = 0.4
     max_init_level: int = 4  # initial levels are uniform in [0, max_init_level]
+    # Training lets a thigh touch the ground (it costs the collision term); evaluation ends the
+    # trial there (protocols set episode.thigh_contact_terminates). On, an episode in which a
+    # thigh touched the ground is not promoted, so a lane is passed only as evaluation would
+    # pass it (with promote_threshold 0.9, its travel bar too); off (default), legged_gym's rule.
+    thigh_contact_blocks_promotion: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 < self.promote_threshold <= 1.0:
@@ -87,17 +92,26 @@ def update_curriculum(
     cfg: CurriculumConfig,
     num_levels: int,
     terminated: jax.Array | None = None,
+    thigh_contact: jax.Array | None = None,
 ) -> CurriculumState:
     """New lanes [N] for environments whose episode is `done` [N]; others keep theirs.
 
     forward_progress, backward_progress [N]: distance covered in each phase divided by the
     commanded distance of that phase (a robot that fell mid-way reports what it had covered).
     terminated [N] bool (optional): the episode ended by a termination (fall, body contact,
-    tip-over), not a time-out; blocks promotion.
+    tip-over), not a time-out; blocks promotion. thigh_contact [N] bool: a thigh touched the
+    ground in the episode; blocks promotion where cfg.thigh_contact_blocks_promotion (needed then).
     """
     fwd = jnp.clip(forward_progress, 0.0, 1.0)
     bwd = jnp.clip(backward_progress, 0.0, 1.0)
     ok = jnp.ones_like(done, dtype=bool) if terminated is None else ~terminated
+    if cfg.thigh_contact_blocks_promotion:
+        if thigh_contact is None:
+            raise ValueError(
+                "CurriculumConfig.thigh_contact_blocks_promotion is on, but update_curriculum "
+                "got no thigh_contact [N] to apply it to"
+            )
+        ok = ok & ~thigh_contact
     promote = done & ok & (fwd >= cfg.promote_threshold) & (bwd >= cfg.promote_threshold)
     demote = done & ~promote & (jnp.minimum(fwd, bwd) < cfg.demote_threshold)
     level = state.level + promote.astype(jnp.int32) - demote.astype(jnp.int32)

@@ -604,6 +604,7 @@ class Lite3Env(Env):
             "forward_progress": jnp.float32(0.0),
             "backward_progress": jnp.float32(0.0),
             "backward_collisions": jnp.int32(0),
+            "thigh_contact_steps": jnp.int32(0),
             "termination_cause": jnp.int32(CAUSE_NONE),
             "truncation": jnp.float32(0.0),
         }
@@ -725,6 +726,9 @@ class Lite3Env(Env):
         bwd_coll = info["backward_collisions"] + ((phase == 1) & (body_collisions > 0)).astype(
             jnp.int32
         )
+        # Steps with a thigh on the ground, both phases: what the curriculum's
+        # thigh_contact_blocks_promotion reads (an evaluation trial would have ended there).
+        thigh_steps = info["thigh_contact_steps"] + jnp.any(thigh_hit).astype(jnp.int32)
 
         info.update(
             rng=rng,
@@ -741,6 +745,7 @@ class Lite3Env(Env):
             forward_progress=fwd,
             backward_progress=bwd,
             backward_collisions=bwd_coll,
+            thigh_contact_steps=thigh_steps,
             termination_cause=cause,
             truncation=truncated.astype(jnp.float32),
         )

@@ -147,6 +147,7 @@ class AutoResetWrapper(Wrapper):
             env.cfg.curriculum,
             env.cfg.terrain.num_levels,
             terminated=info["truncation"] < 0.5,
+            thigh_contact=info["thigh_contact_steps"] > 0,
         )
         return done, (keys[:, 1], lanes.level, lanes.terrain_type, info["clock"])
 

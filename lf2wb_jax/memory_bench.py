@@ -12,8 +12,8 @@ parameter counts matched by `networks.backbones`) is trained as the trainer trai
   lambda_m |m_hat - m|^2 + lambda_v |v_hat - v|^2 (squared norms averaged over steps, the map
   target clipped to +-map_target_clip m as `ppo.PPOConfig` does), proprio normalised by fixed
   dataset statistics;
-- `seeds` training seeds per backbone, trained in one compiled step (vmapped, or one after another
-  with `--seed-batching map`): each seed has its own initialisation and its own stream order
+- `seeds` training seeds per backbone, trained in one compiled step (one after another in it, or
+  vmapped with `--seed-batching vmap`): each seed has its own initialisation and its own stream order
   over the same rendered training episodes (`--train-seed` splits them over runs: `--train-seed 1 --seeds 2` adds seeds 1-2 to a
   `--seeds 1` run, while `--seed` also moves the episodes and the evaluation walks, and
   `--trained-from RUN_A RUN_B` evaluates the split runs' seeds together as one run);
@@ -94,12 +94,13 @@ class BenchConfig:
     window: int = 320  # K (the trainer's window length)
     updates: int = 600  # windows trained per backbone and seed = Adam steps
     seeds: int = 3  # training seeds per backbone: seed, seed + 1, ... (trained in one step)
-    # How the seeds share that step (SEED_BATCHING): "vmap" batches them (each layer's weights get
-    # a seed axis, so a convolution becomes a grouped one), "map" runs them one after another in
-    # it (`lax.map`: plain convolutions on one seed's streams at a time). The same estimators
-    # either way (a test), so it is not part of a saved estimator's key; only the speed differs,
-    # which `benchmarks/bench_memory_train.py` measures (docs/memory.md, session 25).
-    seed_batching: str = "vmap"
+    # How the seeds share that step (SEED_BATCHING): "map" runs them one after another in it
+    # (`lax.map`: plain convolutions on one seed's streams at a time), "vmap" batches them (each
+    # layer's weights get a seed axis, so a convolution becomes a grouped one). The same
+    # estimators either way (a test), so it is not part of a saved estimator's key; only the
+    # speed differs: vmap's grouped convolutions made the full-size step 13x slower on an H200
+    # (0.629 against 0.048 s a window, `benchmarks/bench_memory_train.py`, docs/memory.md).
+    seed_batching: str = "map"
     learning_rate: float = 1e-3
     max_grad_norm: float = 1.0
     map_coef: float = 1.0  # lambda_m (the trainer's PPOConfig.map_coef)
@@ -586,7 +587,7 @@ def make_train_step(est: Any, cfg: BenchConfig, length: int) -> Callable:
     """The jitted training step of all seeds: (params [S], opt_state [S], state [S], ids [S, rows,
     E], offsets [S, rows], data, normaliser, window u) -> (params, opt_state, state, map MSE [S]).
 
-    The seeds are vmapped, or run one after another with `cfg.seed_batching = "map"`; `length`
+    The seeds run one after another (`cfg.seed_batching = "map"`) or are vmapped; `length`
     is the training episode's steps. The data are arguments, not closed-over constants: nothing
     large is baked into the program."""
     max_frames = max_window_frames(cfg.window, cfg.walk.camera.update_every)
@@ -1695,7 +1696,7 @@ def make_parser() -> argparse.ArgumentParser:
         "--seed-batching",
         choices=SEED_BATCHING,
         default=None,
-        help="train the seeds vmapped in one step (default) or one after another in it (map)",
+        help="train the seeds one after another in one step (map, the default) or vmapped in it",
     )
     ap.add_argument(
         "--pauses", default=None, help="seconds standing before the backward phase, e.g. 0,5,10,20"

@@ -9,7 +9,7 @@ default precision, TF32 on an H100).
 The size switch is the environment variable LF2WB_NOTEBOOK_SIZE (`tiny` | `full`; default: tiny
 on a CPU-only machine, full where an accelerator is present). Outputs (figures, tables, run
 directories) go to LF2WB_NOTEBOOK_OUT/<notebook>/ if that is set, else runs/notebooks/<size>/.
-LF2WB_SEED_BATCHING (`vmap` | `map`, default vmap) picks how the memory benchmark's training step
+LF2WB_SEED_BATCHING (`map` | `vmap`, default map) picks how the memory benchmark's training step
 holds its seeds (`memory_bench.BenchConfig.seed_batching`: the same estimators, another speed).
 At `full` size the figures and tables a notebook `publish`es are also copied into docs/img/ and
 docs/tables/ (named nbNN_*), where the documentation links them; `tiny` runs never touch docs/.
@@ -75,10 +75,10 @@ def notebook_size(default: str | None = None) -> str:
 
 
 def seed_batching() -> str:
-    """How the memory benchmark trains its seeds, from LF2WB_SEED_BATCHING (default `vmap`)."""
+    """How the memory benchmark trains its seeds, from LF2WB_SEED_BATCHING (default `map`)."""
     from lf2wb_jax.memory_bench import SEED_BATCHING
 
-    value = os.environ.get(SEED_BATCHING_ENV, "").strip().lower() or "vmap"
+    value = os.environ.get(SEED_BATCHING_ENV, "").strip().lower() or "map"
     if value not in SEED_BATCHING:
         raise ValueError(f"{SEED_BATCHING_ENV} must be one of {SEED_BATCHING}, got {value!r}")
     return value

@@ -118,6 +118,34 @@ def test_zero_done_leaves_the_state_alone(mid_episode, resets):
     _assert_same(subset(mid_episode, done), mid_episode.replace(done=done.astype(jnp.float32)))
 
 
+def test_thigh_contacts_reach_the_curriculum_when_they_block_promotion(tiny_env, mid_episode):
+    """The episode's thigh-contact count (info) is what the curriculum's
+    thigh_contact_blocks_promotion reads: every env solved its lane, two with a thigh down."""
+    import dataclasses
+
+    import envs
+
+    n = 4
+    info = dict(
+        mid_episode.info,
+        forward_progress=jnp.full(n, 100.0),  # m: past every commanded distance
+        backward_progress=jnp.full(n, 100.0),
+        truncation=jnp.ones(n),  # timed out, not terminated
+        thigh_contact_steps=jnp.array([0, 3, 0, 1], jnp.int32),
+        curriculum=dict(mid_episode.info["curriculum"], level=jnp.zeros(n, jnp.int32)),
+    )
+    state = mid_episode.replace(info=info, done=jnp.ones(n))
+    cfg = tiny_env.cfg
+    strict = dataclasses.replace(
+        cfg, curriculum=dataclasses.replace(cfg.curriculum, thigh_contact_blocks_promotion=True)
+    )
+    levels = {}
+    for name, env in (("default", tiny_env), ("strict", envs.make(config=strict))):
+        _, args = AutoResetWrapper(VmapWrapper(env, n), reset_capacity=n)._reset_inputs(state)
+        levels[name] = np.asarray(args[1]).tolist()
+    assert levels == {"default": [1, 1, 1, 1], "strict": [1, 0, 1, 0]}, levels
+
+
 def test_reset_capacity_default_and_bounds(tiny_env):
     assert [default_reset_capacity(n) for n in (4, 16, 1024, 4096, 8192)] == [4, 16, 64, 256, 512]
     assert AutoResetWrapper(VmapWrapper(tiny_env, 4), reset_capacity=99).reset_capacity == 4

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,6 +39,25 @@ def test_promote_demote_stay():
     # Without the termination flag, progress alone decides.
     new = update(state, done, fwd, bwd, jax.random.key(0), CFG, NUM_LEVELS, None)
     assert int(new.level[1]) == 3
+
+
+def test_thigh_contact_blocks_promotion_only_when_set():
+    # env: 0 solved clean, 1 solved with a thigh down, 2 short both ways with a thigh down
+    #      (demoted as before), 3 solved at the forward threshold only with a thigh down
+    state = _state([2, 2, 2, 2])
+    done = jnp.ones(4, bool)
+    fwd = jnp.array([0.95, 0.95, 0.1, 0.9])
+    bwd = jnp.array([0.95, 0.95, 0.1, 0.5])
+    thigh = jnp.array([False, True, True, True])
+    strict = dataclasses.replace(CFG, thigh_contact_blocks_promotion=True)
+    args = (state, done, fwd, bwd, jax.random.key(0))
+    got = update(*args, strict, NUM_LEVELS, None, thigh)
+    np.testing.assert_array_equal(np.asarray(got.level), [3, 2, 1, 2])
+    # Off (the default): the thighs are not read, legged_gym's rule.
+    got = update(*args, CFG, NUM_LEVELS, None, thigh)
+    np.testing.assert_array_equal(np.asarray(got.level), [3, 3, 1, 2])
+    with pytest.raises(ValueError, match="thigh_contact_blocks_promotion"):
+        update(*args, strict, NUM_LEVELS, None, None)
 
 
 def test_solvers_of_the_top_level_get_a_random_level():

@@ -418,6 +418,19 @@ def test_termination_and_truncation_on_crafted_states(tiny_env_batch, fresh):
     assert np.asarray(out.obs["proprio"][2, 2]) < -0.99
 
 
+def test_thigh_contacts_are_counted_without_ending_the_episode(tiny_env_batch, fresh):
+    # Envs 1 and 2 start with the base 10 and 13 cm above the ground: their thighs are in it, the
+    # torso is not. Training goes on (a thigh only costs reward); the episode's count is what
+    # the curriculum's thigh_contact_blocks_promotion reads.
+    qpos = np.asarray(fresh.pipeline_state.qpos).copy()
+    ground = np.asarray(fresh.info["start"][:, 2])
+    qpos[1:3, 2] = ground[1:3] + np.array([0.10, 0.13])
+    out = tiny_env_batch.step(_set_qpos(fresh, qpos), jnp.zeros((4, 12)))
+    np.testing.assert_array_equal(np.asarray(out.done), [0, 0, 0, 0])
+    np.testing.assert_array_equal(np.asarray(out.info["thigh_contact_steps"]), [0, 1, 1, 0])
+    assert (np.asarray(out.metrics["body_collisions"])[1:3] >= 4).all()  # both thighs of a side
+
+
 def test_physics_blow_up_terminates_with_a_finite_reward(tiny_env_batch, fresh):
     qvel = fresh.pipeline_state.qvel.at[1, 0].set(jnp.nan)
     s = fresh.replace(pipeline_state=fresh.pipeline_state.replace(qvel=qvel))

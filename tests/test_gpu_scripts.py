@@ -155,7 +155,8 @@ def _memory_gpu(
     """memory_gpu.sh from a scratch copy of the layout, with `python` stubbed to record its calls."""
     (tmp_path / "benchmarks").mkdir(exist_ok=True)
     script = tmp_path / "benchmarks" / "memory_gpu.sh"
-    script.write_text((REPO / "benchmarks" / "memory_gpu.sh").read_text())
+    for name in ("memory_gpu.sh", "wheels.sh"):  # the script sources wheels.sh beside it
+        (tmp_path / "benchmarks" / name).write_text((REPO / "benchmarks" / name).read_text())
     stub = tmp_path / "bin"
     stub.mkdir(exist_ok=True)
     calls = tmp_path / "python_calls"
@@ -163,6 +164,7 @@ def _memory_gpu(
     (stub / "python").write_text(f'#!/bin/sh\necho "$@ [$LF2WB_SEED_BATCHING]" >> {calls}\n')
     (stub / "python").chmod(0o755)
     env = dict(os.environ, MEMORY_GPU_SIZE="tiny", PATH=f"{stub}{os.pathsep}{os.environ['PATH']}")
+    env["LF2WB_WHEELS_READY"] = "1"  # the wheels' check has a test of its own (below)
     for name in ("MEMORY_GPU_PARTS", "MEMORY_GPU_SEED_BATCHING", "LF2WB_SEED_BATCHING"):
         env.pop(name, None)
     env.update(extra_env or {})
@@ -186,6 +188,18 @@ def test_memory_gpu_rejects_an_unknown_part_before_running_anything(tmp_path):
     assert ran == [] and not (tmp_path / "out").exists()
 
 
+def test_memory_gpu_installs_the_wheels_first_and_stops_when_they_do_not_import(tmp_path):
+    # python3 stubbed to fail: the import check fails, so does the install (no .whl/ here), and
+    # no part runs (session 29's probe ran without the wheels and died at `import mujoco`).
+    stub = tmp_path / "bin"
+    stub.mkdir()
+    (stub / "python3").write_text("#!/bin/sh\necho 'No module named mujoco'; exit 1\n")
+    (stub / "python3").chmod(0o755)
+    out, ran = _memory_gpu(tmp_path, "probe", {"LF2WB_WHEELS_READY": ""})
+    assert out.returncode == 1 and ran == [], (out.stdout, out.stderr)
+    assert not (tmp_path / "out").exists()
+
+
 def test_memory_gpu_parts_run_in_order_and_keep_the_estimators_notebook02_reuses(tmp_path):
     raw = tmp_path / "runs" / "memory_gpu"
     raw.mkdir(parents=True)
@@ -198,9 +212,9 @@ def test_memory_gpu_parts_run_in_order_and_keep_the_estimators_notebook02_reuses
     assert out.returncode == 0, out.stderr
     assert ran == ["benchmarks/bench_memory_train.py", "benchmarks/bench_estimator.py"]
     calls = (tmp_path / "python_calls").read_text()
-    assert "[vmap]" in calls  # the notebooks' default seed layout
-    _memory_gpu(tmp_path, "notebook02", {"MEMORY_GPU_SEED_BATCHING": "map"})
-    assert "02_forgetting_and_overload.py [map]" in (tmp_path / "python_calls").read_text()
+    assert "[map]" in calls  # the notebooks' default seed layout
+    _memory_gpu(tmp_path, "notebook02", {"MEMORY_GPU_SEED_BATCHING": "vmap"})
+    assert "02_forgetting_and_overload.py [vmap]" in (tmp_path / "python_calls").read_text()
     out, ran = _memory_gpu(tmp_path, "notebook02", {"MEMORY_GPU_SEED_BATCHING": "mapped"})
     assert out.returncode == 2 and "unknown layout 'mapped'" in out.stderr and ran == []
     out, ran = _memory_gpu(tmp_path, None)  # the default: all three, a fresh benchmark

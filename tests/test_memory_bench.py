@@ -670,7 +670,10 @@ def split_seeds():
     cfg = mb.tiny_config(train_lanes=3, updates=2, rows=2, window=10)
     data = mb.render_training_data(cfg)
     both = mb.train_backbone(
-        "deltanet", dataclasses.replace(cfg, seeds=2), data, log=lambda s: None
+        "deltanet",
+        dataclasses.replace(cfg, seeds=2, seed_batching="vmap"),
+        data,
+        log=lambda s: None,
     )
     alone = [
         mb.train_backbone(
@@ -679,8 +682,8 @@ def split_seeds():
         for seed in (0, 1)
     ]
     mapped = mb.train_backbone(
-        "deltanet", dataclasses.replace(cfg, seeds=2, seed_batching="map"), data, log=lambda s: None
-    )
+        "deltanet", dataclasses.replace(cfg, seeds=2), data, log=lambda s: None
+    )  # the default layout: one after another
     return cfg, both, alone, mapped, data
 
 
@@ -705,7 +708,7 @@ def test_seeds_trained_together_equal_seeds_trained_alone(tmp_path, split_seeds)
     again = mb.load_trained(saved, dataclasses.replace(cfg, seeds=2), "deltanet")
     assert again is not None and again.seed_batching == "map"  # its seconds are map's
     assert mb.training_key(cfg, "deltanet") == mb.training_key(
-        dataclasses.replace(cfg, seed_batching="map"), "deltanet"
+        dataclasses.replace(cfg, seed_batching="vmap"), "deltanet"
     )  # either way the saved estimators load
     with pytest.raises(ValueError, match="seed_batching"):
         dataclasses.replace(cfg, seed_batching="pmap")
