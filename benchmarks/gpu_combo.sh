@@ -10,7 +10,8 @@
 # OUT_DIR/memory: memory_gpu.sh's three files for the notebooks; OUT_DIR/estimator: the same for
 # the cost table (its tarball holds docs/tables/bench_estimator_train_gpu.md). Budgets:
 # COMBO_BUDGET_S (default 540) is the whole call, the install included; the notebooks get what is
-# left of it less COMBO_ESTIMATOR_S (default 100) for the cost table. The two processes time-share
+# left of it less COMBO_ESTIMATOR_S (default 240; session 29's H200 reached only the second
+# horizon row in 120 s) for the cost table. The two processes time-share
 # the GPU, so the training run's iteration times and the notebooks' stage seconds are measured
 # under contention (not figures to quote); the memory benchmark's RMSEs do not depend on it.
 # PRESET=tiny MEMORY_GPU_SIZE=tiny checks this script on a CPU.
@@ -20,7 +21,7 @@ TRAIN_MIN=${2:?usage: bash benchmarks/gpu_combo.sh OUT_DIR TRAIN_MIN [TRAIN_ARGS
 shift 2
 [[ $TRAIN_MIN =~ ^[0-9]+(\.[0-9]+)?$ ]] || { echo "TRAIN_MIN: '$TRAIN_MIN' is not minutes" >&2; exit 2; }
 BUDGET_S=${COMBO_BUDGET_S:-540}
-ESTIMATOR_S=${COMBO_ESTIMATOR_S:-100}
+ESTIMATOR_S=${COMBO_ESTIMATOR_S:-240}
 t_start=$(date +%s)
 mkdir -p "$OUT/train" "$OUT/memory" "$OUT/estimator"
 OUT=$(cd "$OUT" && pwd)

@@ -14,7 +14,7 @@
 # what is left of MEMORY_GPU_BUDGET_S (default 530 s after the install), so a part that runs
 # long costs the parts after it, never the bundle. MEMORY_GPU_SIZE=tiny runs the same steps at
 # the CPU sizes (a smoke test of this script; nothing is written to docs/ then).
-# MEMORY_GPU_PARTS names the parts to run (default "notebook01 estimator notebook02"; "probe",
+# MEMORY_GPU_PARTS names the parts to run (default "notebook01 notebook02 estimator"; "probe",
 # only when named, times the benchmark's training step into OUT_DIR/bench_memory_train.md, and
 # MEMORY_GPU_SEED_BATCHING=vmap vmaps the notebooks' seeds, 13x slower there); a call
 # without notebook01 keeps its raw outputs, which notebook 02 reuses (benchmarks/gpu_combo.sh runs
@@ -24,7 +24,7 @@ set -u
 OUT=${1:?usage: bash benchmarks/memory_gpu.sh OUT_DIR}
 BUDGET_S=${MEMORY_GPU_BUDGET_S:-530}
 SIZE=${MEMORY_GPU_SIZE:-full}
-PARTS=" ${MEMORY_GPU_PARTS:-notebook01 estimator notebook02} "
+PARTS=" ${MEMORY_GPU_PARTS:-notebook01 notebook02 estimator} "
 RESERVE_S=15 # kept for bundling
 for part in $PARTS; do
   case $part in probe | notebook01 | estimator | notebook02) ;; *)
@@ -89,15 +89,17 @@ step() { # step NAME LIMIT_S CMD...: run with min(LIMIT_S, what is left) seconds
 #    true fp32 and at TF32: which of the two makes notebook 01 slow, and how long it then takes.
 step probe 240 python benchmarks/bench_memory_train.py --size "$SIZE" --windows 5 \
   --backbones deltanet --precision highest,default --out "$OUT/bench_memory_train.md"
-# 1. The memory benchmark (seeds, pauses, recall) through notebook 01. Estimated at 3.6 min, it
-#    did not finish DeltaNet's training (the first of five backbones) in 360 s on session 25's
-#    H100: run the probe first.
+# 1. The memory benchmark (seeds, pauses, recall) through notebook 01. It did not finish DeltaNet's
+#    training (the first of five backbones) in 360 s on session 25's H100 with vmapped seeds;
+#    mapped (the default since session 29's probe) that training takes about 30 s after the
+#    compile.
 step notebook01 "${MEMORY_GPU_NB01_S:-360}" python notebooks/01_backbones_terrain_memory.py
-# 2. fwd+bwd time and memory per backbone, Transformer-XL over horizons 80-640: 120 s reached the
+# 2. Forgetting and overload (10-60 s forward), reusing notebook 01's estimators: ~0.5 min (0.6).
+#    Before the cost table, whose limit would otherwise take what notebook 02 needs.
+step notebook02 120 python notebooks/02_forgetting_and_overload.py
+# 3. fwd+bwd time and memory per backbone, Transformer-XL over horizons 80-640: 120 s reached the
 #    second horizon row on session 29's H200 (five rows, then W = 80 and 160), so 240.
 step estimator 240 python benchmarks/bench_estimator.py --size "$SIZE" --part train --out "$EST_TABLE"
-# 3. Forgetting and overload (10-60 s forward), reusing notebook 01's estimators: ~0.5 min (0.6).
-step notebook02 120 python notebooks/02_forgetting_and_overload.py
 
 # Bundle: docs-ready files at their repository paths, raw outputs without the estimators.
 {

@@ -2,9 +2,9 @@
 
 Each environment owns a lane (level, terrain type). When its episode ends it moves one level up
 if it covered most of both the commanded forward and backward distance and was not terminated
-(no fall, no body contact, no tip-over; optionally no thigh on the ground), one level down if either phase covered little, and stays
-otherwise. Environments that solve the top level
-are sent to a uniformly random level, so the hardest lanes never hold the whole population.
+(no fall, no body contact, no tip-over; optionally no thigh on the ground), one level down if
+either phase covered little, and stays otherwise. Environments that solve the top level are sent
+to a uniformly random level, so the hardest lanes never hold the whole population.
 The type column never changes (types are spread evenly over environments at init).
 """
 
@@ -30,8 +30,9 @@ class CurriculumConfig:
     max_init_level: int = 4  # initial levels are uniform in [0, max_init_level]
     # Training lets a thigh touch the ground (it costs the collision term); evaluation ends the
     # trial there (protocols set episode.thigh_contact_terminates). On, an episode in which a
-    # thigh touched the ground is not promoted, so a lane is passed only as evaluation would
-    # pass it (with promote_threshold 0.9, its travel bar too); off (default), legged_gym's rule.
+    # thigh touched the ground is not promoted, so a lane is passed roughly as evaluation would
+    # pass it (with promote_threshold 0.9, near its travel bar; evaluation counts the final
+    # position over seen ground, this the furthest one); off (default), legged_gym's rule.
     thigh_contact_blocks_promotion: bool = False
 
     def __post_init__(self) -> None:
@@ -104,14 +105,15 @@ def update_curriculum(
     """
     fwd = jnp.clip(forward_progress, 0.0, 1.0)
     bwd = jnp.clip(backward_progress, 0.0, 1.0)
-    ok = jnp.ones_like(done, dtype=bool) if terminated is None else ~terminated
+    # As bools: `~` of an int count is a bitwise not, which would let even counts through.
+    ok = jnp.ones_like(done, dtype=bool) if terminated is None else ~jnp.asarray(terminated, bool)
     if cfg.thigh_contact_blocks_promotion:
         if thigh_contact is None:
             raise ValueError(
                 "CurriculumConfig.thigh_contact_blocks_promotion is on, but update_curriculum "
                 "got no thigh_contact [N] to apply it to"
             )
-        ok = ok & ~thigh_contact
+        ok = ok & ~jnp.asarray(thigh_contact, bool)
     promote = done & ok & (fwd >= cfg.promote_threshold) & (bwd >= cfg.promote_threshold)
     demote = done & ~promote & (jnp.minimum(fwd, bwd) < cfg.demote_threshold)
     level = state.level + promote.astype(jnp.int32) - demote.astype(jnp.int32)

@@ -758,6 +758,7 @@ class Lite3Env(Env):
             forward_progress=fwd,
             backward_progress=bwd,
             backward_collisions=bwd_coll.astype(jnp.float32),
+            thigh_contact_steps=thigh_steps.astype(jnp.float32),
             termination_cause=cause.astype(jnp.float32),
             body_collisions=body_collisions,
         )
@@ -908,6 +909,7 @@ class Lite3Env(Env):
             "forward_progress",
             "backward_progress",
             "backward_collisions",
+            "thigh_contact_steps",
             "termination_cause",
             "body_collisions",
             "reward_clipped",

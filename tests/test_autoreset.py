@@ -118,7 +118,9 @@ def test_zero_done_leaves_the_state_alone(mid_episode, resets):
     _assert_same(subset(mid_episode, done), mid_episode.replace(done=done.astype(jnp.float32)))
 
 
-def test_thigh_contacts_reach_the_curriculum_when_they_block_promotion(tiny_env, mid_episode):
+def test_thigh_contacts_reach_the_curriculum_when_they_block_promotion(
+    tiny_env, mid_episode, resets
+):
     """The episode's thigh-contact count (info) is what the curriculum's
     thigh_contact_blocks_promotion reads: every env solved its lane, two with a thigh down."""
     import dataclasses
@@ -144,6 +146,12 @@ def test_thigh_contacts_reach_the_curriculum_when_they_block_promotion(tiny_env,
         _, args = AutoResetWrapper(VmapWrapper(env, n), reset_capacity=n)._reset_inputs(state)
         levels[name] = np.asarray(args[1]).tolist()
     assert levels == {"default": [1, 1, 1, 1], "strict": [1, 0, 1, 0]}, levels
+    # The new episodes count afresh, on the full and the sparse reset path alike.
+    full, sparse, _ = resets
+    for reset in (full, sparse):
+        fresh = reset(state, jnp.array([True, True, False, False]))
+        counts = np.asarray(fresh.info["thigh_contact_steps"])
+        np.testing.assert_array_equal(counts, [0, 0, 0, 1])
 
 
 def test_reset_capacity_default_and_bounds(tiny_env):

@@ -43,19 +43,19 @@ def test_promote_demote_stay():
 
 def test_thigh_contact_blocks_promotion_only_when_set():
     # env: 0 solved clean, 1 solved with a thigh down, 2 short both ways with a thigh down
-    #      (demoted as before), 3 solved at the forward threshold only with a thigh down
-    state = _state([2, 2, 2, 2])
+    #      (demoted as before), 3 solved the top level with a thigh down (stays: no re-draw)
+    state = _state([2, 2, 2, NUM_LEVELS - 1])
     done = jnp.ones(4, bool)
-    fwd = jnp.array([0.95, 0.95, 0.1, 0.9])
-    bwd = jnp.array([0.95, 0.95, 0.1, 0.5])
-    thigh = jnp.array([False, True, True, True])
+    fwd = jnp.array([0.95, 0.95, 0.1, 0.95])
+    bwd = jnp.array([0.95, 0.95, 0.1, 0.95])
+    thigh = jnp.array([0, 2, 1, 3], jnp.int32)  # step counts: any nonzero count blocks
     strict = dataclasses.replace(CFG, thigh_contact_blocks_promotion=True)
     args = (state, done, fwd, bwd, jax.random.key(0))
     got = update(*args, strict, NUM_LEVELS, None, thigh)
-    np.testing.assert_array_equal(np.asarray(got.level), [3, 2, 1, 2])
-    # Off (the default): the thighs are not read, legged_gym's rule.
+    np.testing.assert_array_equal(np.asarray(got.level), [3, 2, 1, NUM_LEVELS - 1])
+    # Off (the default): the thighs are not read, legged_gym's rule (env 3 re-drawn at random).
     got = update(*args, CFG, NUM_LEVELS, None, thigh)
-    np.testing.assert_array_equal(np.asarray(got.level), [3, 3, 1, 2])
+    np.testing.assert_array_equal(np.asarray(got.level)[:3], [3, 3, 1])
     with pytest.raises(ValueError, match="thigh_contact_blocks_promotion"):
         update(*args, strict, NUM_LEVELS, None, None)
 

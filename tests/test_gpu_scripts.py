@@ -161,7 +161,9 @@ def _memory_gpu(
     stub.mkdir(exist_ok=True)
     calls = tmp_path / "python_calls"
     calls.unlink(missing_ok=True)  # this call's python runs only
-    (stub / "python").write_text(f'#!/bin/sh\necho "$@ [$LF2WB_SEED_BATCHING]" >> {calls}\n')
+    (stub / "python").write_text(
+        f'#!/bin/sh\necho "$@ [$LF2WB_SEED_BATCHING] [PYTHONPATH=$PYTHONPATH]" >> {calls}\n'
+    )
     (stub / "python").chmod(0o755)
     env = dict(os.environ, MEMORY_GPU_SIZE="tiny", PATH=f"{stub}{os.pathsep}{os.environ['PATH']}")
     env["LF2WB_WHEELS_READY"] = "1"  # the wheels' check has a test of its own (below)
@@ -188,31 +190,48 @@ def test_memory_gpu_rejects_an_unknown_part_before_running_anything(tmp_path):
     assert ran == [] and not (tmp_path / "out").exists()
 
 
-def test_memory_gpu_installs_the_wheels_first_and_stops_when_they_do_not_import(tmp_path):
-    # python3 stubbed to fail: the import check fails, so does the install (no .whl/ here), and
-    # no part runs (session 29's probe ran without the wheels and died at `import mujoco`).
+def _python3_stub(tmp_path: Path, pip_ok: bool, imports: bool) -> None:
+    """`python3` for wheels.sh: `-m pip ...` exits per pip_ok, the import check per imports."""
     stub = tmp_path / "bin"
-    stub.mkdir()
-    (stub / "python3").write_text("#!/bin/sh\necho 'No module named mujoco'; exit 1\n")
+    stub.mkdir(exist_ok=True)
+    check = "exit 0" if imports else "echo 'ModuleNotFoundError: No module named mujoco'; exit 1"
+    pip = "exit 0" if pip_ok else "exit 1"
+    body = f'#!/bin/sh\ncase "$1" in -m) {pip};; -c) {check};; esac\nexit 0\n'
+    (stub / "python3").write_text(body)
     (stub / "python3").chmod(0o755)
-    out, ran = _memory_gpu(tmp_path, "probe", {"LF2WB_WHEELS_READY": ""})
+
+
+def test_memory_gpu_installs_the_wheels_first_and_stops_when_they_do_not_import(tmp_path):
+    """Session 29's probe ran without the carried wheels and died at `import mujoco`: the script
+    now installs them into /tmp/site, puts it on the path, and runs no part if they fail."""
+    check = {"LF2WB_WHEELS_READY": ""}  # the check on (the helper skips it by default)
+    _python3_stub(tmp_path, pip_ok=True, imports=True)
+    out, ran = _memory_gpu(tmp_path, "probe", check)
+    assert out.returncode == 0 and ran == ["benchmarks/bench_memory_train.py"], out.stderr
+    assert "PYTHONPATH=/tmp/site:" in (tmp_path / "python_calls").read_text()
+    _python3_stub(tmp_path, pip_ok=False, imports=False)  # no wheels to install
+    out, ran = _memory_gpu(tmp_path, "probe", check)
     assert out.returncode == 1 and ran == [], (out.stdout, out.stderr)
-    assert not (tmp_path / "out").exists()
+    _python3_stub(tmp_path, pip_ok=True, imports=False)  # installed, still not importing
+    out, ran = _memory_gpu(tmp_path, "probe", check)
+    assert out.returncode == 1 and ran == [], (out.stdout, out.stderr)
+    assert "the carried wheels do not import (ModuleNotFoundError: No module named mujoco)" in (
+        out.stderr
+    )
 
 
 def test_memory_gpu_parts_run_in_order_and_keep_the_estimators_notebook02_reuses(tmp_path):
     raw = tmp_path / "runs" / "memory_gpu"
     raw.mkdir(parents=True)
     (raw / "estimators.msgpack").write_text("from notebook 01")
-    out, ran = _memory_gpu(tmp_path, "notebook02 estimator")  # the order given does not matter
+    out, ran = _memory_gpu(tmp_path, "estimator notebook02")  # the order given does not matter
     assert out.returncode == 0, out.stderr
-    assert ran == ["benchmarks/bench_estimator.py", "notebooks/02_forgetting_and_overload.py"]
+    # Notebook 02 before the cost table, whose 240 s limit would otherwise take its time.
+    assert ran == ["notebooks/02_forgetting_and_overload.py", "benchmarks/bench_estimator.py"]
     assert (raw / "estimators.msgpack").exists()  # without notebook 01 the raw outputs stay
     out, ran = _memory_gpu(tmp_path, "estimator probe")  # the probe runs only when named, first
     assert out.returncode == 0, out.stderr
     assert ran == ["benchmarks/bench_memory_train.py", "benchmarks/bench_estimator.py"]
-    calls = (tmp_path / "python_calls").read_text()
-    assert "[map]" in calls  # the notebooks' default seed layout
     _memory_gpu(tmp_path, "notebook02", {"MEMORY_GPU_SEED_BATCHING": "vmap"})
     assert "02_forgetting_and_overload.py [vmap]" in (tmp_path / "python_calls").read_text()
     out, ran = _memory_gpu(tmp_path, "notebook02", {"MEMORY_GPU_SEED_BATCHING": "mapped"})
@@ -221,9 +240,11 @@ def test_memory_gpu_parts_run_in_order_and_keep_the_estimators_notebook02_reuses
     assert out.returncode == 0, out.stderr
     assert ran == [
         "notebooks/01_backbones_terrain_memory.py",
-        "benchmarks/bench_estimator.py",
         "notebooks/02_forgetting_and_overload.py",
+        "benchmarks/bench_estimator.py",
     ]
+    calls = (tmp_path / "python_calls").read_text()
+    assert "01_backbones_terrain_memory.py [map]" in calls  # the notebooks' default seed layout
     assert not (raw / "estimators.msgpack").exists()
 
 
