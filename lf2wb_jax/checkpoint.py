@@ -123,6 +123,37 @@ def one_line(err: BaseException) -> str:
     return text or type(root).__name__
 
 
+class OlderLayoutError(DamagedCheckpointError):
+    """A full checkpoint whose state lacks leaves the present code's state has (a field added
+    since it was written, e.g. an env info counter): unreadable as it is, but not damaged."""
+
+    def __init__(self, message: str, path: Path | None, missing: list[str]) -> None:
+        super().__init__(message, path)
+        self.missing = missing
+
+
+def _leaf_names(tree: Any) -> list[str]:
+    """Dotted names of a pytree's leaves as Orbax names the arrays it saves ("info.x", "a.0")."""
+
+    def name(key: Any) -> str:
+        return str(getattr(key, "key", getattr(key, "name", getattr(key, "idx", key))))
+
+    paths = jax.tree_util.tree_leaves_with_path(tree)
+    return [".".join(name(k) for k in path) for path, _ in paths]
+
+
+def _missing_leaves(manager: ocp.CheckpointManager, step: int, abstract: Any) -> list[str]:
+    """Leaves of `abstract` (a state target) that checkpoint `step`'s state item does not hold;
+    empty where its metadata does not read (then the checkpoint is damaged, not older)."""
+    try:
+        saved = manager.item_metadata(step)[STATE_ITEM]
+        tree = getattr(saved, "tree", saved)
+        held = {getattr(m, "name", None) for m in jax.tree.leaves(tree)}
+    except Exception:  # noqa: BLE001 - unreadable metadata: the caller's damaged error stands
+        return []
+    return [n for n in _leaf_names(_fill_empty(abstract)) if n not in held]
+
+
 def _damaged(where: Path, item: str, err: BaseException) -> DamagedCheckpointError:
     """The DamagedCheckpointError for a failed read of `item` in step directory `where`."""
     root = err
@@ -410,7 +441,23 @@ def restore(
     with _reading(directory, step, STATE_ITEM):
         manager = open_manager(directory, max_to_keep=None)
         try:
-            restored = manager.restore(step, args=target)
+            try:
+                restored = manager.restore(step, args=target)
+            except Exception:
+                # Told apart from damage only after a failed read: the metadata costs a file read.
+                missing = _missing_leaves(manager, step, abstract)
+                if not missing:
+                    raise
+                where = Path(directory) / str(step)
+                shown = ", ".join(missing[:4]) + (
+                    f" and {len(missing) - 4} more" if missing[4:] else ""
+                )
+                raise OlderLayoutError(
+                    f"checkpoint {where} was written by an older layout of the training state: "
+                    f"it lacks {shown} (added since), so it cannot resume this code's run",
+                    where,
+                    missing,
+                ) from None
         finally:
             manager.close()
     return _restore_empty(abstract, restored[STATE_ITEM]), step

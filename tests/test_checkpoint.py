@@ -46,6 +46,24 @@ def test_round_trip_is_exact_including_empty_and_none_leaves(tmp_path):
     np.testing.assert_array_equal(policy["params"]["w"], tree["params"]["w"])
 
 
+def test_a_state_of_an_older_layout_is_named_so_and_damage_is_not(tmp_path):
+    """A checkpoint whose state lacks a leaf the present state has (a field added since, e.g.
+    the env's thigh-contact counter of session 29) fails to restore as an OlderLayoutError that
+    names the leaf; a truncated checkpoint of the present layout stays plain damage."""
+    _save(tmp_path / "old", [3])
+    newer = dict(_tree(), info={"thigh_contact_steps": jnp.zeros(2, jnp.int32)})
+    with pytest.raises(ckpt.OlderLayoutError, match="older layout") as err:
+        ckpt.restore(tmp_path / "old", jax.eval_shape(lambda: newer))
+    assert err.value.missing == ["info.thigh_contact_steps"]
+    assert err.value.path == tmp_path / "old" / "3"
+    _save(tmp_path / "cut", [3])
+    for f in (tmp_path / "cut" / "3" / "state").rglob("d/*"):
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    with pytest.raises(ckpt.DamagedCheckpointError) as err:
+        ckpt.restore(tmp_path / "cut", jax.eval_shape(_tree))
+    assert not isinstance(err.value, ckpt.OlderLayoutError), err.value
+
+
 def test_latest_step_ignores_an_unfinished_save(tmp_path):
     _save(tmp_path, [2, 4])
     # What a kill in the middle of saving step 6 leaves behind: Orbax's temporary directory.

@@ -93,6 +93,34 @@ def test_resume_passes_over_a_damaged_checkpoint_in_one_line(fake_trainer, tmp_p
     _no_orbax_logs(caplog)
 
 
+def test_resume_names_a_checkpoint_of_an_older_state_layout(fake_trainer, tmp_path, capfd):
+    """A full checkpoint written before a state leaf was added (session 29's env counter) is
+    passed over in one line that says so, not as damage, and the run resumes from its compact
+    checkpoint; the real state's leaf names match what Orbax saved (no false 'older layout')."""
+    run = _run(fake_trainer, tmp_path / "a")
+    target = T._state_target(fake_trainer, jax.random.PRNGKey(0))
+    manager = ckpt.open_manager(run / CHECKPOINT_DIR, max_to_keep=None)
+    assert ckpt._missing_leaves(manager, 4, target) == []
+    manager.close()
+
+    real = ckpt.restore
+
+    def restore(directory, abstract, *args, **kwargs):  # a state layout with one leaf more
+        grown = abstract._replace(rng={"rng": abstract.rng, "added": abstract.rng})
+        return real(directory, grown, *args, **kwargs)
+
+    capfd.readouterr()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ckpt, "restore", restore)
+        _resume(fake_trainer, run, **{"run.iterations": 6})
+    out, err = capfd.readouterr()
+    line = _one_line(err)
+    assert "was written by an older layout of the training state" in line, line
+    assert "rng.added" in line and "damaged or unreadable" not in line, line
+    assert f"resuming from the compact checkpoint {run / COMPACT_DIR / '4'}" in out
+    assert _iterations(run) == [1, 2, 3, 4, 5, 6]
+
+
 def test_resume_stops_in_one_line_when_no_checkpoint_restores(
     fake_trainer, tmp_path, capfd, monkeypatch
 ):
