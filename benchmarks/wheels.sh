@@ -1,6 +1,6 @@
 # Sourced by the GPU-machine scripts (gpu_train.sh, gpu_combo.sh, memory_gpu.sh): ensure_wheels
-# installs the carried cp312 wheels (.whl/, from ../shared/tools/gpu_wheels.sh) into /tmp/site once per machine;
-# the caller puts /tmp/site on PYTHONPATH. LF2WB_WHEELS_READY marks them checked, so processes
+# installs the carried cp312 wheels (.whl/, from ../shared/tools/gpu_wheels.sh) into /tmp/site
+# once per machine; the caller puts /tmp/site on PYTHONPATH. LF2WB_WHEELS_READY marks them checked, so processes
 # started afterwards (parallel arms, the combo's two halves) skip the check.
 wheels_import() {  # wheels_import: do the trainer's modules import from /tmp/site? (errors to stdout)
   PYTHONPATH=/tmp/site:${PYTHONPATH:-} python3 -c "import mujoco.mjx, brax" 2>&1

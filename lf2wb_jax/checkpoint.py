@@ -132,14 +132,16 @@ class OlderLayoutError(DamagedCheckpointError):
         self.missing = missing
 
 
+def leaf_name(path: tuple, sep: str = "/") -> str:
+    """A leaf's key path as "a/b/0/c", the same whether a level is a dict, a NamedTuple or a list
+    (Orbax restores an optimiser state's NamedTuples as dicts when read without a target); with
+    `sep="."` the name Orbax gives the array it saves ("info.x", "a.0")."""
+    return sep.join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path)
+
+
 def _leaf_names(tree: Any) -> list[str]:
-    """Dotted names of a pytree's leaves as Orbax names the arrays it saves ("info.x", "a.0")."""
-
-    def name(key: Any) -> str:
-        return str(getattr(key, "key", getattr(key, "name", getattr(key, "idx", key))))
-
-    paths = jax.tree_util.tree_leaves_with_path(tree)
-    return [".".join(name(k) for k in path) for path, _ in paths]
+    """Orbax's names of a pytree's leaves (`leaf_name` with dots)."""
+    return [leaf_name(path, ".") for path, _ in jax.tree_util.tree_leaves_with_path(tree)]
 
 
 def _missing_leaves(manager: ocp.CheckpointManager, step: int, abstract: Any) -> list[str]:

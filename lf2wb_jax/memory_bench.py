@@ -13,8 +13,8 @@ parameter counts matched by `networks.backbones`) is trained as the trainer trai
   target clipped to +-map_target_clip m as `ppo.PPOConfig` does), proprio normalised by fixed
   dataset statistics;
 - `seeds` training seeds per backbone, trained in one compiled step (one after another in it, or
-  vmapped with `--seed-batching vmap`): each seed has its own initialisation and its own stream order
-  over the same rendered training episodes (`--train-seed` splits them over runs: `--train-seed 1 --seeds 2` adds seeds 1-2 to a
+  vmapped with `--seed-batching vmap`): each seed has its own initialisation and its own stream
+  order over the same rendered training episodes (`--train-seed` splits them over runs: `--train-seed 1 --seeds 2` adds seeds 1-2 to a
   `--seeds 1` run, while `--seed` also moves the episodes and the evaluation walks, and
   `--trained-from RUN_A RUN_B` evaluates the split runs' seeds together as one run);
 then evaluated, with windows of K and carried state (which equals step-by-step inference), on

@@ -805,14 +805,8 @@ def _restore_newest(
     raise _none_restores(run_dir, damaged, "--resume: ")
 
 
-def _leaf_name(path: tuple) -> str:
-    """A leaf's path as "a/b/0/c", the same whether a level is a dict, a NamedTuple or a list
-    (Orbax restores an optimiser state's NamedTuples as dicts when read without a target)."""
-    return "/".join(str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k)))) for k in path)
-
-
 def _keyed_leaves(tree: Any) -> dict[str, Any]:
-    return {_leaf_name(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
+    return {ckpt.leaf_name(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
 
 
 def _match_tree(target: Any, source: Any, what: str, origin: str) -> Any:
@@ -821,7 +815,7 @@ def _match_tree(target: Any, source: Any, what: str, origin: str) -> Any:
     problems = []
     paths = jax.tree_util.tree_leaves_with_path(target)
     for path, leaf in paths:
-        name, shown = _leaf_name(path), jax.tree_util.keystr(path)
+        name, shown = ckpt.leaf_name(path), jax.tree_util.keystr(path)
         if name not in have:
             problems.append(f"{what}{shown}: missing")
         elif tuple(have[name].shape) != tuple(leaf.shape):
@@ -834,7 +828,7 @@ def _match_tree(target: Any, source: Any, what: str, origin: str) -> Any:
             "parameters): " + "; ".join(problems[:8]) + ("; ..." if len(problems) > 8 else "")
         )
     leaves = [
-        jax.device_put(jnp.asarray(have[_leaf_name(p)], leaf.dtype), leaf.sharding)
+        jax.device_put(jnp.asarray(have[ckpt.leaf_name(p)], leaf.dtype), leaf.sharding)
         for p, leaf in paths
     ]
     return jax.tree_util.tree_unflatten(jax.tree.structure(target), leaves)

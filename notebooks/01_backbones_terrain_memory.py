@@ -26,8 +26,8 @@
 #   estimator loss, windows of $K$ steps and a carried state;
 # * each is evaluated on fresh lanes in the paper's protocols P1-P5 at difficulty
 #   $\delta \in \{0.2, 0.4, 0.6, 0.8\}$, with the state carried over the whole episode;
-# * every backbone is trained with several seeds (trained in one compiled step, one after another), so each number comes
-#   with the spread over seeds;
+# * every backbone is trained with several seeds (in one compiled step, one after another), so
+#   each number comes with the spread over seeds;
 # * and two further views of the same estimators: P1 with the robot standing still for a while
 #   between the phases ("a robot that waits"), and the error against the metres walked since the
 #   recalled ground was last in the camera's view (the recall curve).
