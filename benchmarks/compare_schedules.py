@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from benchmarks._report import emit  # noqa: E402
 from lf2wb_jax.checkpoint import RESUMABLE_FIELDS, flatten_config  # noqa: E402
+from lf2wb_jax.config import PRESETS, preset_config, to_dict  # noqa: E402
 from lf2wb_jax.curves import signal, training_minutes  # noqa: E402
 from lf2wb_jax.train import DEVICES_PREFIX, read_metrics  # noqa: E402
 
@@ -55,8 +57,22 @@ def window_mean(rows: list[dict], x: np.ndarray, at: float, width: float, key: s
 
 
 def read_config(run_dir: Path) -> dict:
-    """The resolved config of a run directory's config.json (a nested dict)."""
-    return json.loads((run_dir / "config.json").read_text())["config"]
+    """The resolved config of a run directory's config.json (a nested dict); a field the run
+    predates reads as its preset's current value (a run from before a flag was added ran with
+    what the flag's default does, and would otherwise differ from a later run as 'missing')."""
+    data = json.loads((run_dir / "config.json").read_text())
+    preset = data.get("preset") if data.get("preset") in PRESETS else "paper"
+    return with_defaults(data["config"], to_dict(preset_config(preset)))
+
+
+def with_defaults(saved: Mapping, defaults: Mapping) -> dict:
+    """`saved` (nested) with the keys it lacks taken from `defaults`, recursively."""
+    out = dict(defaults)
+    for key, value in saved.items():
+        default = defaults.get(key)
+        both = isinstance(value, Mapping) and isinstance(default, Mapping)
+        out[key] = with_defaults(value, default) if both else value
+    return out
 
 
 def schedule(config: dict) -> dict[str, float]:

@@ -43,10 +43,14 @@ esac
 # and the notebooks render with the env's sensor code, and session 29's probe, run on a machine
 # whose /tmp/site had not been put on the path, failed at `import mujoco`. A no-op where they
 # import already (a CPU checkout with the project installed).
+# A failed install is also written to the log in OUT_DIR, the file a device call brings back.
 source "$(dirname "$0")/wheels.sh"
-ensure_wheels || exit 1
-export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
 mkdir -p "$OUT"
+if ! ensure_wheels 2>"$OUT/memory_gpu_log.txt"; then
+  cat "$OUT/memory_gpu_log.txt" >&2
+  exit 1
+fi
+export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
 OUT=$(cd "$OUT" && pwd)
 RAW=runs/memory_gpu # raw outputs, inside the repository so the tar carries repo-relative paths
 [[ $PARTS == *" notebook01 "* ]] && rm -rf "$RAW" # a fresh benchmark: no stale estimators

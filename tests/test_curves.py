@@ -165,3 +165,30 @@ def test_the_arms_table_names_what_changes_learning_not_bookkeeping():
     cells = differing_fields({Path("a"): base, Path("b"): lanes})
     assert cells[Path("b")] == "run.init_curriculum=True, run.init_from=src"
     assert cells[Path("a")] == "run.init_curriculum=False, run.init_from=None"
+
+
+def test_the_arms_table_fills_a_field_an_older_run_predates(tmp_path):
+    """compare_schedules.read_config: a run written before a flag existed reads as the flag's
+    preset value, so it differs from a later run only where that run set the flag."""
+    from benchmarks.compare_schedules import differing_fields, read_config
+    from lf2wb_jax import config as C
+
+    new = C.to_dict(
+        C.apply_overrides(C.paper_config(), {"env.curriculum.thigh_contact_blocks_promotion": True})
+    )
+    old = C.to_dict(C.paper_config())
+    del old["env"]["curriculum"]["thigh_contact_blocks_promotion"]  # written before the flag
+    same = C.to_dict(C.paper_config())
+    for name, cfg in {"old": old, "new": new, "same": same}.items():
+        (tmp_path / name).mkdir()
+        payload = {"preset": "paper", "config": cfg}
+        (tmp_path / name / "config.json").write_text(json.dumps(payload))
+    configs = {tmp_path / n: read_config(tmp_path / n) for n in ("old", "new", "same")}
+    cells = differing_fields(configs)
+    key = "env.curriculum.thigh_contact_blocks_promotion"
+    assert cells[tmp_path / "old"] == f"{key}=False"
+    assert cells[tmp_path / "new"] == f"{key}=True"
+    assert cells[tmp_path / "same"] == f"{key}=False"
+    # Two runs that agree once the old one is filled show no difference at all.
+    del configs[tmp_path / "new"]
+    assert set(differing_fields(configs).values()) == {"-"}

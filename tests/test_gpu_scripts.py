@@ -215,9 +215,10 @@ def test_memory_gpu_installs_the_wheels_first_and_stops_when_they_do_not_import(
     _python3_stub(tmp_path, pip_ok=True, imports=False)  # installed, still not importing
     out, ran = _memory_gpu(tmp_path, "probe", check)
     assert out.returncode == 1 and ran == [], (out.stdout, out.stderr)
-    assert "the carried wheels do not import (ModuleNotFoundError: No module named mujoco)" in (
-        out.stderr
-    )
+    said = "the carried wheels do not import (ModuleNotFoundError: No module named mujoco)"
+    assert said in out.stderr
+    # ... and in the log in OUT_DIR, which a device call brings back (its stderr may be cut).
+    assert said in (tmp_path / "out" / "memory_gpu_log.txt").read_text()
 
 
 def test_memory_gpu_parts_run_in_order_and_keep_the_estimators_notebook02_reuses(tmp_path):
