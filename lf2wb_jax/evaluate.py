@@ -480,24 +480,72 @@ def tracking_from_records(
 _COMPILE_GUESS_S = {"cpu": 40.0, "gpu": 60.0}
 
 
+# Compiled rollouts by `rollout_key`, shared by the runs of one evaluation (`main`): runs of one
+# architecture in one protocol need one compile, not one each. The persistent compilation cache
+# does not serve this: a second lowering of the same rollout in one process differs from the
+# first (CPU, session 30: two copies of one checkpoint wrote two cache entries, 58 and 66 s), and
+# on a GPU each extra run of an arms comparison cost its own 57-70 s compile (session 29).
+Compiled = dict[str, Callable[..., dict[str, jax.Array]]]
+
+# PPO fields the deployed policy's step reads (`train.LoadedPolicy.act`); the rest is learning.
+_ACT_PPO_FIELDS = ("normalize_observations", "obs_clip", "depth_dtype")
+
+
+def rollout_key(policy: Any, env_cfg: Any, steps: int, switch: int | None, batch: int) -> str:
+    """What a compiled rollout depends on besides its arguments (JSON): the env's config but its
+    curriculum (trials reset on given lanes, `reset_on_lane`, so the curriculum's rules never
+    enter a rollout: arms that differ only there share one compile), the networks' configs, the
+    PPO fields the policy's step reads, the parameters' shapes, the length, switch and batch."""
+    from lf2wb_jax.config import to_dict
+
+    env = {k: v for k, v in to_dict(env_cfg).items() if k != "curriculum"}
+    c = policy.config
+    shapes = jax.tree.map(lambda x: f"{jnp.dtype(x.dtype)}{list(x.shape)}", policy.params)
+    key = {
+        "env_name": c.run.env_name,
+        "env": env,
+        "backbone": c.backbone,
+        "estimator": to_dict(c.estimator),
+        "policy": to_dict(c.policy),
+        "ppo": {k: getattr(c.ppo, k) for k in _ACT_PPO_FIELDS},
+        "params": [str(jax.tree.structure(shapes)), jax.tree.leaves(shapes)],
+        "steps": steps,
+        "switch": switch,
+        "batch": batch,
+    }
+    return json.dumps(key, sort_keys=True, default=str)
+
+
 class _Runner:
     """Runs batches of trials through compiled rollouts: prints before each compile, advances
-    the progress bar per batch. One per evaluated policy."""
+    the progress bar per batch. One per evaluated policy; `compiled` (shared between runs) keeps
+    the rollouts it compiled for the next run of the same key."""
 
     def __init__(
-        self, policy: Any, cfg: EvalConfig, log: Callable[[str], None], progress: Any
+        self,
+        policy: Any,
+        cfg: EvalConfig,
+        log: Callable[[str], None],
+        progress: Any,
+        compiled: Compiled | None = None,
     ) -> None:
         self.policy, self.cfg, self.log, self.progress = policy, cfg, log, progress
+        self.compiled = {} if compiled is None else compiled
         self.batch = min(cfg.batch, cfg.trials)
         platform = jax.devices()[0].platform
         self.compile_guess = _COMPILE_GUESS_S.get(platform, _COMPILE_GUESS_S["gpu"])
 
     def compile(
-        self, env: Any, steps: int, what: str, switch: int | None = None
+        self, env: Any, env_cfg: Any, steps: int, what: str, switch: int | None = None
     ) -> Callable[..., dict[str, jax.Array]]:
-        """The rollout of `steps` steps in `env`, compiled for one batch (with a message); with
+        """The rollout of `steps` steps in `env` (built from `env_cfg`), compiled for one batch
+        (with a message), or the one an earlier run of the same `rollout_key` compiled; with
         `switch`, the paired rollout whose second arm zeroes the memory there."""
         b, pol = self.batch, self.policy
+        key = rollout_key(pol, env_cfg, steps, switch, b)
+        if key in self.compiled:
+            self.log(f"  the rollout of {what}: compiled for an earlier run of this architecture")
+            return self.compiled[key]
         args = (
             pol.params,
             pol.normaliser,
@@ -515,6 +563,7 @@ class _Runner:
         compiled = make_rollout(env, pol, steps, switch).lower(*args).compile()
         self.compile_guess = max(time.perf_counter() - t0, 1.0)
         self.log(f"  compiled in {time.perf_counter() - t0:.1f} s")
+        self.compiled[key] = compiled
         return compiled
 
     def trials(
@@ -567,11 +616,12 @@ def evaluate_run(
     log: Callable[[str], None] = print,
     make_env: Callable[[str, Any], Any] | None = None,
     progress: Any = None,
+    compiled: Compiled | None = None,
 ) -> tuple[Any, list[Cell]]:
     """Evaluate one run directory (or checkpoint path) in every protocol x delta cell.
 
     `make_env(env_name, env_config)` builds the env (default `envs.registry.make`; tests pass a
-    stand-in with the same reset_on_lane/step interface).
+    stand-in with the same reset_on_lane/step interface); `compiled` as in `evaluate_policy`.
     """
     from lf2wb_jax.train import load_policy
 
@@ -583,7 +633,7 @@ def evaluate_run(
     except FileNotFoundError as err:
         raise FileNotFoundError(f"{path}: {err}") from None  # err names the checkpoint dir
     log(f"{path}: {policy.config.backbone} policy, checkpoint step {policy.step}")
-    return policy, evaluate_policy(policy, cfg, log, make_env, progress)
+    return policy, evaluate_policy(policy, cfg, log, make_env, progress, compiled)
 
 
 def evaluate_policy(
@@ -592,25 +642,27 @@ def evaluate_policy(
     log: Callable[[str], None] = print,
     make_env: Callable[[str, Any], Any] | None = None,
     progress: Any = None,
+    compiled: Compiled | None = None,
 ) -> list[Cell]:
     """Every protocol x delta cell of a loaded policy (`train.LoadedPolicy`), in that order;
     with `cfg.zero_memory_at_switch` each cell also holds the ablation's outcomes (`Cell.zeroed`).
 
-    `progress` (a tqdm bar or None) advances by one per rollout batch.
+    `progress` (a tqdm bar or None) advances by one per rollout batch. `compiled` (a dict shared
+    by the runs of one evaluation, with one `make_env`) reuses the rollouts earlier runs of the
+    same `rollout_key` compiled and keeps this run's.
     """
     make_env = make_env or _default_make_env
-    runner = _Runner(policy, cfg, log, progress)
+    runner = _Runner(policy, cfg, log, progress, compiled)
     cells: list[Cell] = []
     deltas = P.parse_deltas(cfg.deltas)
     lanes = np.arange(cfg.trials) % cfg.lanes_per_delta
     for pi, protocol in enumerate(cfg.protocol_list()):
-        env = make_env(
-            policy.config.run.env_name, eval_env_config(policy.config.env, protocol, cfg)
-        )
+        env_cfg = eval_env_config(policy.config.env, protocol, cfg)
+        env = make_env(policy.config.run.env_name, env_cfg)
         sched = protocol.schedule(env.dt)
         # With the ablation both arms run in one rollout that branches at the switch.
         switch = sched.forward_steps if cfg.zero_memory_at_switch else None
-        rollout = runner.compile(env, sched.total_steps, protocol.label, switch)
+        rollout = runner.compile(env, env_cfg, sched.total_steps, protocol.label, switch)
         for di, delta in enumerate(deltas):
             t0 = time.perf_counter()
             key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), pi), di)
@@ -645,11 +697,13 @@ def evaluate_tracking(
     log: Callable[[str], None] = print,
     make_env: Callable[[str, Any], Any] | None = None,
     progress: Any = None,
+    compiled: Compiled | None = None,
 ) -> list[Tracking]:
     """Velocity tracking of a loaded policy in each protocol on flat lanes: `cfg.trials` trials
-    per protocol, mean |v_x - v_cmd| per phase (torso-frame forward velocity, m/s)."""
+    per protocol, mean |v_x - v_cmd| per phase (torso-frame forward velocity, m/s); `compiled`
+    as in `evaluate_policy`."""
     make_env = make_env or _default_make_env
-    runner = _Runner(policy, cfg, log, progress)
+    runner = _Runner(policy, cfg, log, progress, compiled)
     out: list[Tracking] = []
     lanes = np.zeros(cfg.trials, np.int64)
     for pi, protocol in enumerate(cfg.protocol_list()):
@@ -657,7 +711,8 @@ def evaluate_tracking(
         env_cfg = _thigh_rule(flat, cfg)
         env = make_env(policy.config.run.env_name, env_cfg)
         sched = protocol.schedule(env.dt)
-        rollout = runner.compile(env, sched.total_steps, f"{protocol.label} on flat lanes")
+        what = f"{protocol.label} on flat lanes"
+        rollout = runner.compile(env, env_cfg, sched.total_steps, what)
         key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), pi), 10_000)
         label = f"{protocol.name} flat (tracking)"
         (rec,) = runner.trials(rollout, key, 0, lanes, label=label)
@@ -1095,14 +1150,19 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Path]:
         print(line, flush=True)
     enable_compilation_cache()
     results, tracked, written = [], [], []
+    compiled: Compiled = {}  # runs of one architecture share their rollouts' compiles
     for run, out, policy in zip(runs, run_out, policies, strict=True):
         label = run_label(policy, run)
         with tqdm(total=cfg.planned_batches(), desc=label, unit="batch", dynamic_ncols=True) as bar:
             log = lambda s: tqdm.write(s, file=sys.stdout)
             log(f"{run}: {policy.config.backbone} policy, checkpoint step {policy.step}")
             try:
-                cells = evaluate_policy(policy, cfg, log, progress=bar)
-                tracking = evaluate_tracking(policy, cfg, log, progress=bar) if cfg.tracking else []
+                cells = evaluate_policy(policy, cfg, log, progress=bar, compiled=compiled)
+                tracking = (
+                    evaluate_tracking(policy, cfg, log, progress=bar, compiled=compiled)
+                    if cfg.tracking
+                    else []
+                )
             except ValueError as err:
                 bar.close()
                 cli.fail(PROG, f"{run}: {err}")

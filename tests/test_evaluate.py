@@ -407,6 +407,36 @@ def test_zero_memory_at_switch_equals_a_reset_at_the_switch(kind):
     )  # the crafted env ignores actions
 
 
+def test_runs_of_one_architecture_share_a_compiled_rollout():
+    """evaluate_policy's `compiled`: a second checkpoint of one architecture (other weights and
+    curriculum rules, which no trial reads) reuses the first's rollout, and its trials equal
+    those of a rollout compiled for it alone; another architecture compiles its own."""
+    a = _policy("deltanet")
+    curriculum = dataclasses.replace(a.config.env.curriculum, thigh_contact_blocks_promotion=True)
+    env_b = dataclasses.replace(a.config.env, curriculum=curriculum)
+    b = dataclasses.replace(
+        a,
+        config=dataclasses.replace(a.config, env=env_b),
+        params=jax.tree.map(lambda x: 1.5 * x + 0.01, a.params),
+    )
+    cfg = _cfg(deltas=(0.2,), trials=2, lanes_per_delta=2, batch=2, zero_memory_at_switch=True)
+    make = lambda n, c: CraftedEnv(c)  # noqa: E731
+    logs: list[str] = []
+    shared: dict = {}
+    (cell_a,) = E.evaluate_policy(a, cfg, logs.append, make, compiled=shared)
+    (cell_b,) = E.evaluate_policy(b, cfg, logs.append, make, compiled=shared)
+    assert sum("compiled in" in line for line in logs) == 1, logs
+    assert sum("compiled for an earlier run" in line for line in logs) == 1, logs
+    (alone,) = E.evaluate_policy(b, cfg, lambda s: None, make)
+    for shared_arm, own in ((cell_b, alone), (cell_b.zeroed, alone.zeroed)):
+        np.testing.assert_allclose(shared_arm.rmse, own.rmse, rtol=1e-6, atol=1e-7)
+    assert np.abs(cell_b.rmse - cell_a.rmse).max() > 1e-4  # each run's own weights
+    env_cfg = E.eval_env_config(a.config.env, cfg.protocol_list()[0], cfg)
+    keys = {E.rollout_key(p, env_cfg, 20, 10, 2) for p in (a, b)}
+    assert len(keys) == 1 and E.rollout_key(_policy("lstm"), env_cfg, 20, 10, 2) not in keys
+    assert E.rollout_key(a, env_cfg, 20, None, 2) not in keys  # the plain rollout differs
+
+
 def test_where_trials_fail_from_records():
     sched = P.Protocol("T", 0.1, 0.1).schedule()  # 5 + 5 steps of 0.02 s
     protocol = sched.protocol
