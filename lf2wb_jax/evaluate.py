@@ -287,6 +287,9 @@ class Cell:
     end_step: np.ndarray
     commanded_backward: np.ndarray
     zeroed: Cell | None = None  # the same trials with the memory zeroed at the switch, if run
+    # int [N]: the lane each trial ran on (trials of a lane share its terrain), or None where
+    # the trials are independent; the success interval then allows for the lanes' clustering
+    lane: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -294,10 +297,18 @@ class Cell:
         return int(self.success.size)
 
     def rate(self) -> tuple[float, float, float]:
-        """Success rate and its Wilson 95% interval, in percent."""
+        """Success rate and its 95% interval, in percent: Wilson's, at the effective sample size
+        of the lanes' clustering where `lane` is set (`protocols.clustered_wilson_interval`)."""
         k = int(self.success.sum())
-        lo, hi = P.wilson_interval(k, self.n)
+        if self.lane is None:
+            lo, hi = P.wilson_interval(k, self.n)
+        else:
+            lo, hi = P.clustered_wilson_interval(self.success, self.lane)
         return 100.0 * k / self.n, 100.0 * float(lo), 100.0 * float(hi)
+
+    def design_effect(self) -> float:
+        """How much the lanes' clustering inflates the success rate's variance (1: none)."""
+        return 1.0 if self.lane is None else P.design_effect(self.success, self.lane)
 
     def collision_rate(self) -> float:
         """Percent of trials with a body/leg-terrain contact in the backward phase."""
@@ -336,9 +347,15 @@ def _backward_fraction(
 
 
 def cell_from_records(
-    protocol: P.Protocol, delta: float, sched: P.Schedule, rec: dict, dt: float
+    protocol: P.Protocol,
+    delta: float,
+    sched: P.Schedule,
+    rec: dict,
+    dt: float,
+    lanes: np.ndarray | None = None,
 ) -> Cell:
-    """Outcomes of one cell from the rollout records (host arrays [N, T])."""
+    """Outcomes of one cell from the rollout records (host arrays [N, T]); `lanes` int [N] the
+    lane of each trial (None: independent trials)."""
     n_f = sched.forward_steps
     terminated = np.asarray(rec["terminated"], bool)
     success = P.success(terminated, rec["x"], rec["cmd_vx"], n_f, dt)
@@ -375,6 +392,7 @@ def cell_from_records(
         ),
         last,
         commanded,
+        lane=None if lanes is None else np.asarray(lanes, np.int64),
     )
 
 
@@ -670,7 +688,7 @@ def evaluate_policy(
             recs = runner.trials(
                 rollout, key, di, lanes, label=label, arms=1 + (switch is not None)
             )
-            cell = cell_from_records(protocol, delta, sched, recs[0], env.dt)
+            cell = cell_from_records(protocol, delta, sched, recs[0], env.dt, lanes)
             rate, lo, hi = cell.rate()
             fell_fwd, fell_bwd = cell.fall_rates()
             line = (
@@ -680,7 +698,7 @@ def evaluate_policy(
                 f"back {fell_bwd:.1f}%, backed past the start {cell.past_start_rate():.1f}%"
             )
             if cfg.zero_memory_at_switch:
-                cell.zeroed = cell_from_records(protocol, delta, sched, recs[1], env.dt)
+                cell.zeroed = cell_from_records(protocol, delta, sched, recs[1], env.dt, lanes)
                 z_rate, _, _ = cell.zeroed.rate()
                 line += (
                     f"; memory zeroed at the switch: success {z_rate:.1f}%, backward RMSE "
@@ -863,7 +881,10 @@ def write_tables(
             else "Thigh contacts do not end a trial here (--thigh-contact-continues, a "
             "diagnostic): success allows them. "
         )
-        + "Cells: success % [95% Wilson interval].\n",
+        + "Cells: success % [95% interval]. Trials on one lane share its terrain, so the "
+        f"interval is Wilson's at the effective number of trials ({cfg.lanes_per_delta} lanes a "
+        "delta; `protocols.clustered_wilson_interval`), wider than the independent trials' "
+        "where lanes differ; the CSV gives each cell's design effect.\n",
         paper_table(rows, _fmt_rate),
         "\nBackward-phase body/leg collisions with the terrain (% of trials):\n",
         paper_table(rows, lambda c: f"{c.collision_rate():.1f}"),
@@ -882,7 +903,7 @@ def write_tables(
             "\n## Memory zeroed at the forward->backward switch\n",
             "The same trials with the estimator state reset to its initial state at the first "
             "backward step (`--zero-memory-at-switch`): what the memory of the forward walk is "
-            "worth. Success % [95% Wilson interval]:\n",
+            "worth. Success % [95% interval, as above]:\n",
             paper_table(rows, lambda c: _fmt_rate(c.zeroed)),
             "\nEstimator backward-phase map RMSE with the memory zeroed (m, before any fall):\n",
             paper_table(rows, lambda c: f"{c.zeroed.backward_rmse():.3f}"),
@@ -920,12 +941,13 @@ def write_tables(
                     "zeroed_backward_rmse_m", "zeroed_fell_backward_pct",
                     "paired_memory_only", "paired_zeroed_only", "paired_p",
                     "survived_memory_only", "survived_zeroed_only", "survived_p",
-                    "device"])  # fmt: skip
+                    "design_effect", "zeroed_design_effect", "device"])  # fmt: skip
         for label, cells in rows:
             for c in cells:
                 rate, lo, hi = c.rate()
                 causes = [int((c.causes == i).sum()) for i in range(1, len(CAUSES))]
                 z = [""] * 12
+                z_deff = "" if c.zeroed is None else f"{c.zeroed.design_effect():.3f}"
                 if c.zeroed is not None:
                     z_rate, z_lo, z_hi = c.zeroed.rate()
                     pa, pb, pp = paired_successes(c)
@@ -940,7 +962,7 @@ def write_tables(
                             f"{c.collision_steps.mean():.2f}", f"{c.backward_rmse():.5f}",
                             *causes, *[f"{v:.2f}" for v in c.fall_rates()],
                             f"{c.mean_backward_fraction():.4f}", f"{c.past_start_rate():.2f}",
-                            *z, device])  # fmt: skip
+                            *z, f"{c.design_effect():.3f}", z_deff, device])  # fmt: skip
     # An earlier evaluation's tracking table would otherwise sit beside tables it does not match.
     (out_dir / f"{stem}_tracking.csv").unlink(missing_ok=True)
     if tracking:
@@ -992,7 +1014,7 @@ def write_trials(path: Path, rows: Sequence[tuple[str, list[Cell]]]) -> None:
         w = csv.writer(f)
         w.writerow(["run", "protocol", "delta", "arm", "trial", "success", "cause", "end_step",
                     "x_first", "x_rear_forward", "x_switch", "x_end",
-                    "commanded_backward_m", "backward_collision_steps"])  # fmt: skip
+                    "commanded_backward_m", "backward_collision_steps", "lane"])  # fmt: skip
         for label, cells in rows:
             for c in cells:
                 for arm, cell in (("memory", c), ("zeroed", c.zeroed)):
@@ -1004,7 +1026,8 @@ def write_trials(path: Path, rows: Sequence[tuple[str, list[Cell]]]) -> None:
                                     int(cell.end_step[i]),
                                     *[f"{v:.4f}" for v in cell.x_marks[i]],
                                     f"{cell.commanded_backward[i]:.4f}",
-                                    int(cell.collision_steps[i])])  # fmt: skip
+                                    int(cell.collision_steps[i]),
+                                    "" if cell.lane is None else int(cell.lane[i])])  # fmt: skip
 
 
 PROG = "evaluate"

@@ -340,6 +340,43 @@ def wilson_interval(
     return lo, hi
 
 
+def design_effect(success: np.ndarray, cluster: np.ndarray) -> float:
+    """Variance inflation (>= 1) of a success rate from bool success [N] whose trials share
+    clusters (int cluster [N], e.g. the lane each trial ran on): the between-cluster
+    (ratio-estimator) variance of the rate over the binomial one, floored at 1."""
+    s = np.asarray(success, np.float64).ravel()
+    c = np.asarray(cluster).ravel()
+    if s.shape != c.shape or s.size == 0:
+        raise ValueError(
+            f"design_effect: success {s.shape} and cluster {c.shape} must match, N > 0"
+        )
+    ids, inverse = np.unique(c, return_inverse=True)
+    n, p = s.size, s.mean()
+    if ids.size < 2 or p in (0.0, 1.0):
+        return 1.0  # no between-cluster spread to estimate
+    k_j = np.bincount(inverse, weights=s)
+    n_j = np.bincount(inverse).astype(np.float64)
+    j = ids.size
+    var_cluster = j / (j - 1) * np.sum(np.square(k_j - p * n_j)) / n**2
+    return max(1.0, float(var_cluster / (p * (1 - p) / n)))
+
+
+def clustered_wilson_interval(
+    success: np.ndarray, cluster: np.ndarray, z: float = Z_95
+) -> tuple[float, float]:
+    """Wilson interval (lo, hi) of the success rate of bool success [N] with trials grouped in
+    clusters (int [N]), fractions: Wilson's at the effective sample size N / design effect.
+
+    Trials on one lane share its terrain, so they are not independent: lanes that all succeed
+    or all fail count as about as many trials as there are lanes, not N. Independent trials
+    (one per cluster, or no spread between clusters) keep about Wilson's interval.
+    """
+    s = np.asarray(success, bool).ravel()
+    n_eff = s.size / design_effect(s, cluster)
+    lo, hi = wilson_interval(s.mean() * n_eff, n_eff, z)
+    return float(lo), float(hi)
+
+
 def trials_for_half_width(half_width: float = 0.05, z: float = Z_95) -> int:
     """Fewest trials for which every Wilson interval (any success count) is within +-half_width."""
     if not 0.0 < half_width < 0.5:

@@ -156,7 +156,9 @@ def test_evaluate_run_counts_crafted_outcomes(tiny_run_dir):
     np.testing.assert_array_equal(cells[0].causes, np.where(lanes == 2, 3, 0))
     np.testing.assert_array_equal(cells[1].causes, np.zeros(6))
     rate, lo, hi = cells[0].rate()
-    ref_lo, ref_hi = P.wilson_interval(2, 6)
+    # Lane 0's trials all succeed, the others' all fail: 3 lanes count as 3 - 1 = 2 trials.
+    np.testing.assert_array_equal(cells[0].lane, lanes)
+    ref_lo, ref_hi = P.wilson_interval(2 / 6 * 2, 2)
     assert rate == pytest.approx(100 * 2 / 6)
     assert (lo, hi) == pytest.approx((100 * ref_lo, 100 * ref_hi))
     # RMSE traces stop where a trial terminated (step 12 is after the switch at step 10).

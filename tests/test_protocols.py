@@ -139,6 +139,51 @@ def test_trials_for_half_width_is_the_smallest_sufficient_n():
         P.wilson_interval(5, 3)
 
 
+def test_design_effect_closed_forms():
+    # Lanes that all succeed or all fail: the rate's spread is the lanes', J - 1 effective trials.
+    lane = np.repeat(np.arange(8), 16)
+    s = np.isin(lane, [1, 4, 6])
+    assert P.design_effect(s, lane) == pytest.approx(s.size / 7)
+    lo, hi = P.clustered_wilson_interval(s, lane)
+    ref = _wilson_reference(3 / 8 * 7, 7)
+    np.testing.assert_allclose([lo, hi], ref, atol=1e-9)
+    # One trial a lane: the ratio estimator's N / (N - 1) over the binomial variance.
+    s1 = np.arange(40) % 5 == 0
+    assert P.design_effect(s1, np.arange(40)) == pytest.approx(40 / 39)
+    # No spread between lanes (or a single lane, or no success): Wilson's interval itself.
+    even = np.tile([True, False, False, False], 8)
+    assert P.design_effect(even, np.repeat(np.arange(8), 4)) == 1.0
+    np.testing.assert_allclose(
+        P.clustered_wilson_interval(even, np.zeros(32, int)), _wilson_reference(8, 32), atol=1e-9
+    )
+    assert P.design_effect(np.zeros(32, bool), np.arange(32) % 4) == 1.0
+    with pytest.raises(ValueError, match="cluster"):
+        P.design_effect(s, lane[:-1])
+
+
+@pytest.mark.parametrize("icc, floor", [(0.0, 0.93), (0.15, 0.88)])
+def test_clustered_interval_covers_where_wilson_does_not(icc, floor):
+    # Monte Carlo against the model it is for: 8 lanes of 16 trials, each lane's success
+    # probability drawn from a beta with mean 0.25 and intra-lane correlation `icc`.
+    rng = np.random.default_rng(0)
+    lanes, per_lane, mu, sims = 8, 16, 0.25, 1000
+    lane = np.repeat(np.arange(lanes), per_lane)
+    covered = np.zeros(2)
+    for _ in range(sims):
+        if icc:
+            p = rng.beta(mu * (1 / icc - 1), (1 - mu) * (1 / icc - 1), lanes)
+        else:
+            p = np.full(lanes, mu)
+        s = (rng.random((lanes, per_lane)) < p[:, None]).ravel()
+        lo, hi = P.clustered_wilson_interval(s, lane)
+        w_lo, w_hi = P.wilson_interval(int(s.sum()), s.size)
+        covered += [lo <= mu <= hi, w_lo <= mu <= w_hi]
+    clustered, wilson = covered / sims
+    assert clustered >= floor
+    if icc:
+        assert wilson < 0.8 < clustered  # independent-trial intervals undercover clustered lanes
+
+
 def test_rmse_helpers_against_numpy_loops():
     rng = np.random.default_rng(0)
     pred, target = rng.normal(size=(2, 3, 7, 5, 4))
