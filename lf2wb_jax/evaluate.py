@@ -71,7 +71,10 @@ class EvalConfig:
     p5_backward_s: float = 30.0  # Table I's header (its text's list says 20 s)
     durations: tuple[tuple[str, float, float], ...] = ()  # (name, forward_s, backward_s) overrides
     terrain_types: tuple[str, ...] = EVAL_TERRAIN_TYPES
-    lanes_per_delta: int = 8  # distinct lanes per delta (types cycled, seeds differ)
+    # Distinct lanes per delta (types cycled, seeds differ). Trials of a lane share its terrain
+    # (the interval allows for it, `Cell.rate`); 32 rather than session 30's 8 cost the same
+    # on the CPU (the ray casts and MJX's heightfield collider read only cells near the robot).
+    lanes_per_delta: int = 32
     batch: int = 512  # trials simulated at once
     seed: int = EVAL_SEED
     # Also run every cell with the estimator state zeroed at the forward->backward switch (the
