@@ -63,9 +63,11 @@ def table(speeds: P.BackwardSpeed, relative: P.BackwardSpeed, title: str) -> str
 
 
 def commanded_backward_speed(policy: Any, protocol: str, rec: Any) -> float:
-    """The backward speed (m/s) a recorded episode was commanded: the env's reset on the same
-    key as `recording.record_loaded_policy` (lane 0 of the protocol env, clock 0), from the
-    recording's metadata (delta, terrain type, seed)."""
+    """The backward speed (m/s) a recorded episode was commanded: its metadata's
+    `commanded_speeds_mps`, or for a recording from before they were kept, the env's reset on
+    the same key as `recording.record_loaded_policy` (lane 0 of the protocol env, clock 0)."""
+    if "commanded_speeds_mps" in rec.metadata:
+        return float(rec.metadata["commanded_speeds_mps"][1])
     import jax
     import jax.numpy as jnp
 

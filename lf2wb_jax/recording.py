@@ -550,7 +550,7 @@ def make_env_rollout(
 ) -> Any:
     """A jitted `rollout(key, act_state) -> frames` of one `envs.lite3.Lite3Env` episode on lane
     (level, terrain_type): per-frame arrays [num_steps, ...] (qpos, depth, maps, phase, done,
-    termination cause, reward terms).
+    termination cause, reward terms, the commanded (forward, backward) speeds).
 
     `act(act_state, obs, reset) -> (act_state, action [12], map_pred [H_m, W_m] or None)` is
     called on the unbatched obs of each frame before its step, so frame t holds the state after
@@ -569,6 +569,7 @@ def make_env_rollout(
             "map_true": true_map,
             "map_pred": jnp.full_like(true_map, jnp.nan) if pred is None else pred,
             "phase": state.info["phase"],
+            "speeds": state.info["speeds"],  # (forward, backward) commanded, m/s
             "done": state.done,
             "cause": state.info["termination_cause"],
             "rewards": {
@@ -608,6 +609,8 @@ def recording_from_frames(
         jnp.asarray(qpos[:, :3], jnp.float32), jnp.asarray(rot, jnp.float32)
     )
     pred = frames["map_pred"]
+    # The episode's commanded speeds (drawn at its reset) beside what the caller says of it.
+    metadata = {"commanded_speeds_mps": [float(v) for v in frames["speeds"][0]], **(metadata or {})}
     return assemble(
         env.mj_model,
         qpos,

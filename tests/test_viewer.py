@@ -321,6 +321,19 @@ def test_cli_records_a_protocol_episode_of_a_tiny_preset_run(tiny_run_dir, tmp_p
     assert (
         rec.terrain_origin[0] <= x0 <= rec.terrain_origin[0] + rec.terrain_heights.shape[1] * 0.05
     )
+    # The commanded speeds it keeps are those the env's own reset draws on the recording's key
+    # (how benchmarks/backward_speed.py found them before recordings kept them).
+    import jax
+    import jax.numpy as jnp
+
+    from lf2wb_jax import protocols, train
+    from lf2wb_jax.recording import protocol_env
+
+    env_cfg = train.load_policy(tiny_run_dir).config.env
+    env = protocol_env(env_cfg, protocols.get_protocols(["P1"])[0], 0.4, "mixed", 0)
+    zero = jnp.int32(0)
+    ref = env.reset_on_lane(jax.random.key(0), zero, zero, zero, render=False).info["speeds"]
+    np.testing.assert_allclose(rec.metadata["commanded_speeds_mps"], np.asarray(ref), rtol=1e-6)
 
 
 def test_no_serve_is_a_single_flag(tmp_path, capsys):
