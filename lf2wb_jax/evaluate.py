@@ -758,23 +758,25 @@ def _fmt_rate(cell: Cell) -> str:
     return f"{rate:.1f} [{lo:.1f}, {hi:.1f}]"
 
 
-def paired_successes(cell: Cell) -> tuple[int, int, float]:
-    """(trials that succeed with the memory only, with it zeroed only, two-sided sign-test p) of a
-    cell with its ablation: the arms share each trial's forward walk, so the discordant trials
-    are what the memory changed."""
+def paired_successes(cell: Cell, by_lane: bool = False) -> tuple[int, int, float]:
+    """(trials that succeed with the memory only, with it zeroed only, two-sided p) of a cell
+    with its ablation: the arms share each trial's forward walk, so the discordant trials are
+    what the memory changed. p is the exact sign test's over trials, or with `by_lane` the
+    sign-flip test over the cell's lanes (`protocols.clustered_sign_test`), which allows for
+    the trials of a lane sharing its terrain."""
     if cell.zeroed is None:
         raise ValueError("paired_successes: the cell has no memory-zeroed arm")
     kept, zeroed = np.asarray(cell.success, bool), np.asarray(cell.zeroed.success, bool)
-    return _discordant(kept, zeroed)
+    return _paired(kept, zeroed, cell, by_lane)
 
 
-def paired_survival(cell: Cell) -> tuple[int, int, float]:
+def paired_survival(cell: Cell, by_lane: bool = False) -> tuple[int, int, float]:
     """(trials that reached the switch and survive the walk back with the memory only, with it
-    zeroed only, two-sided sign-test p) of a cell with its ablation. Survival ignores the 90%
-    travel bar: it counts the falls the memory prevents, which a more careful, slower walk back
-    can hide from the success rate (session 27: 33 against 16 trials, p = 0.021, on the H100
-    at step 353 of the lineage, where the successes were 4 against 8)."""
-    return _discordant(*_survivors(cell)[1:])
+    zeroed only, two-sided p as in `paired_successes`) of a cell with its ablation. Survival
+    ignores the 90% travel bar: it counts the falls the memory prevents, which a more careful,
+    slower walk back can hide from the success rate (session 27: 33 against 16 trials,
+    p = 0.021, on the H100 at step 353 of the lineage, where the successes were 4 against 8)."""
+    return _paired(*_survivors(cell)[1:], cell, by_lane)
 
 
 def _survivors(cell: Cell) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -788,24 +790,36 @@ def _survivors(cell: Cell) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return reached, kept, zeroed
 
 
-def _discordant(kept: np.ndarray, zeroed: np.ndarray) -> tuple[int, int, float]:
-    """(True in kept only, True in zeroed only, two-sided exact sign-test p) of two bool [N]."""
-    a, b = int(np.sum(kept & ~zeroed)), int(np.sum(zeroed & ~kept))
-    n = a + b
-    # Integer numerator and denominator: exact, and no float overflow for n > 1023.
-    tail = sum(math.comb(n, i) for i in range(min(a, b) + 1)) / 2**n if n else 0.5
-    return a, b, min(1.0, 2.0 * tail)
+def _paired(
+    kept: np.ndarray, zeroed: np.ndarray, cell: Cell, by_lane: bool
+) -> tuple[int, int, float]:
+    """(True in kept only, True in zeroed only, two-sided p) of two bool [N] of `cell`."""
+    a, b, p = P.sign_test(kept, zeroed)
+    if by_lane:
+        lane = getattr(cell, "lane", None)
+        if lane is None:
+            raise ValueError("by_lane: the cell's trials carry no lanes (Cell.lane is None)")
+        p = P.clustered_sign_test(kept, zeroed, lane)
+    return a, b, p
+
+
+def _fmt_p(cell: Cell, paired: Callable[..., tuple[int, int, float]]) -> str:
+    """'p = ...' of a paired count, and the lanes' p where the cell's trials carry lanes."""
+    _, _, p = paired(cell)
+    if getattr(cell, "lane", None) is None:
+        return f"p = {p:.2g}"
+    return f"p = {p:.2g}; by lane {paired(cell, by_lane=True)[2]:.2g}"
 
 
 def _fmt_paired(cell: Cell) -> str:
-    a, b, p = paired_successes(cell)
-    return f"{a} / {b} (p = {p:.2g})"
+    a, b, _ = paired_successes(cell)
+    return f"{a} / {b} ({_fmt_p(cell, paired_successes)})"
 
 
 def _fmt_survival(cell: Cell) -> str:
-    a, b, p = paired_survival(cell)
+    a, b, _ = paired_survival(cell)
     reached, kept, zeroed = (int(np.sum(m)) for m in _survivors(cell))
-    return f"{kept} / {zeroed} of {reached}; {a} / {b} (p = {p:.2g})"
+    return f"{kept} / {zeroed} of {reached}; {a} / {b} ({_fmt_p(cell, paired_survival)})"
 
 
 def _fmt_where(cell: Cell) -> str:
@@ -911,12 +925,15 @@ def write_tables(
             "\nEstimator backward-phase map RMSE with the memory zeroed (m, before any fall):\n",
             paper_table(rows, lambda c: f"{c.zeroed.backward_rmse():.3f}"),
             "\nPaired: trials that succeed with the memory only / with it zeroed only (both arms "
-            "walk each trial's forward phase once), and the two-sided sign test's p:\n",
+            "walk each trial's forward phase once), and the two-sided p of the sign test over "
+            "trials, then by lane: the sign-flip test over lanes "
+            "(`protocols.clustered_sign_test`), which allows for the trials of a lane sharing "
+            "its terrain, as the intervals do:\n",
             paper_table(rows, _fmt_paired),
             "\nPaired survival of the walk back, the 90% travel bar left out: of the trials that "
             "reached the switch, those that survive the backward phase with the memory / with it "
             "zeroed; then the trials that survive with the memory only / with it zeroed only, "
-            "and the two-sided sign test's p:\n",
+            "and the two-sided p's as above:\n",
             paper_table(rows, _fmt_survival),
         ]
     if tracking:
@@ -944,13 +961,18 @@ def write_tables(
                     "zeroed_backward_rmse_m", "zeroed_fell_backward_pct",
                     "paired_memory_only", "paired_zeroed_only", "paired_p",
                     "survived_memory_only", "survived_zeroed_only", "survived_p",
-                    "design_effect", "zeroed_design_effect", "device"])  # fmt: skip
+                    "design_effect", "zeroed_design_effect", "paired_p_lanes",
+                    "survived_p_lanes", "device"])  # fmt: skip
         for label, cells in rows:
             for c in cells:
                 rate, lo, hi = c.rate()
                 causes = [int((c.causes == i).sum()) for i in range(1, len(CAUSES))]
                 z = [""] * 12
                 z_deff = "" if c.zeroed is None else f"{c.zeroed.design_effect():.3f}"
+                lane_p = ["", ""]
+                if c.zeroed is not None and c.lane is not None:
+                    lane_p = [f"{paired_successes(c, by_lane=True)[2]:.4g}",
+                              f"{paired_survival(c, by_lane=True)[2]:.4g}"]  # fmt: skip
                 if c.zeroed is not None:
                     z_rate, z_lo, z_hi = c.zeroed.rate()
                     pa, pb, pp = paired_successes(c)
@@ -965,7 +987,8 @@ def write_tables(
                             f"{c.collision_steps.mean():.2f}", f"{c.backward_rmse():.5f}",
                             *causes, *[f"{v:.2f}" for v in c.fall_rates()],
                             f"{c.mean_backward_fraction():.4f}", f"{c.past_start_rate():.2f}",
-                            *z, f"{c.design_effect():.3f}", z_deff, device])  # fmt: skip
+                            *z, f"{c.design_effect():.3f}", z_deff, *lane_p,
+                            device])  # fmt: skip
     # An earlier evaluation's tracking table would otherwise sit beside tables it does not match.
     (out_dir / f"{stem}_tracking.csv").unlink(missing_ok=True)
     if tracking:

@@ -377,6 +377,52 @@ def clustered_wilson_interval(
     return float(lo), float(hi)
 
 
+def sign_test(a: np.ndarray, b: np.ndarray) -> tuple[int, int, float]:
+    """(True in a only, True in b only, two-sided exact sign-test p) of paired bool a, b [N]:
+    McNemar's exact test, the discordant pairs as independent fair coins under the null."""
+    a, b = np.asarray(a, bool).ravel(), np.asarray(b, bool).ravel()
+    if a.shape != b.shape:
+        raise ValueError(f"sign_test: the arms' shapes {a.shape} and {b.shape} differ")
+    only_a, only_b = int(np.sum(a & ~b)), int(np.sum(b & ~a))
+    n = only_a + only_b
+    # Integer numerator and denominator: exact, and no float overflow for n > 1023.
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2**n if n else 0.5
+    return only_a, only_b, min(1.0, 2.0 * tail)
+
+
+def clustered_sign_test(a: np.ndarray, b: np.ndarray, cluster: np.ndarray) -> float:
+    """Two-sided p of paired bool a, b [N] whose pairs share clusters (int [N], e.g. lanes): the
+    exact sign-flip test of the net count sum(a & ~b) - sum(b & ~a), flipping each cluster's
+    net count as a whole.
+
+    Under the null (the arms exchangeable within each pair) a cluster's net count is as likely
+    negated, however its pairs are correlated, so the test holds its level where the sign test
+    over trials does not: 4 lanes whose every discordant trial favours a give p = 2 / 2^4,
+    not 2 / 2^n. With one pair per cluster it is the sign test (`sign_test`).
+    """
+    a, b = np.asarray(a, bool).ravel(), np.asarray(b, bool).ravel()
+    c = np.asarray(cluster).ravel()
+    if not a.shape == b.shape == c.shape:
+        raise ValueError(
+            f"clustered_sign_test: arms {a.shape}, {b.shape} and cluster {c.shape} must match"
+        )
+    _, inverse = np.unique(c, return_inverse=True)
+    net = np.bincount(inverse, weights=a.astype(np.int64) - b).astype(np.int64)
+    observed = abs(int(net.sum()))
+    if observed == 0:
+        return 1.0
+    # The null distribution of the sum of +-|net_j|, each sign a fair coin: one convolution per
+    # cluster over integer offsets, so it is exact up to float rounding (no sampling).
+    sizes = np.abs(net[net != 0])
+    total = int(sizes.sum())
+    prob = np.zeros(2 * total + 1)
+    prob[total] = 1.0
+    for d in sizes:
+        prob = 0.5 * (np.roll(prob, d) + np.roll(prob, -d))  # no wrap: |sum| <= total
+    values = np.abs(np.arange(-total, total + 1))
+    return float(min(1.0, prob[values >= observed].sum()))
+
+
 def trials_for_half_width(half_width: float = 0.05, z: float = Z_95) -> int:
     """Fewest trials for which every Wilson interval (any success count) is within +-half_width."""
     if not 0.0 < half_width < 0.5:

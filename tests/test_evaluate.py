@@ -347,6 +347,28 @@ def test_paired_successes_count_the_discordant_trials_with_a_sign_test():
         E.paired_successes(SimpleNamespace(success=np.array([t]), zeroed=None))
 
 
+def test_paired_counts_by_lane_flip_each_lanes_net_count():
+    # 2 lanes, all 6 discordant trials favouring the memory: p = 2 / 2^6 over trials, 2 / 2^2
+    # over lanes; survival (nobody falls going forward) likewise.
+    t, f = True, False
+    kept = np.array([t, t, t, t, t, t, f, f])
+    cell = SimpleNamespace(
+        success=kept,
+        fell_forward=np.zeros(8, bool),
+        fell_backward=~kept,
+        lane=np.array([0, 1, 0, 1, 0, 1, 0, 1]),
+        zeroed=SimpleNamespace(success=np.zeros(8, bool), fell_backward=np.ones(8, bool)),
+    )
+    assert E.paired_successes(cell) == (6, 0, pytest.approx(2 / 64))
+    assert E.paired_successes(cell, by_lane=True) == (6, 0, pytest.approx(0.5))
+    assert E.paired_survival(cell, by_lane=True) == (6, 0, pytest.approx(0.5))
+    assert E._fmt_paired(cell) == "6 / 0 (p = 0.031; by lane 0.5)"
+    cell.lane = None
+    assert E._fmt_paired(cell) == "6 / 0 (p = 0.031)"
+    with pytest.raises(ValueError, match="Cell.lane"):
+        E.paired_successes(cell, by_lane=True)
+
+
 def test_paired_survival_counts_the_walks_back_survived_by_one_arm_only():
     t, f = True, False
     cell = SimpleNamespace(

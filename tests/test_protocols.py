@@ -184,6 +184,53 @@ def test_clustered_interval_covers_where_wilson_does_not(icc, floor):
         assert wilson < 0.8 < clustered  # independent-trial intervals undercover clustered lanes
 
 
+def test_clustered_sign_test_closed_forms():
+    # One pair a cluster: the exact sign test over trials (McNemar's), whatever the cluster ids.
+    rng = np.random.default_rng(3)
+    for n in (1, 7, 40):
+        a, b = rng.random((2, n)) < 0.5
+        _, _, p = P.sign_test(a, b)
+        assert P.clustered_sign_test(a, b, rng.permutation(n)) == pytest.approx(p, rel=1e-12)
+    # 9 against 1 discordant trials: 2 (C(10,0) + C(10,1)) / 2^10.
+    a9 = np.array([True] * 9 + [False])
+    assert P.sign_test(a9, ~a9) == (9, 1, pytest.approx(2 * 11 / 1024))
+    # 4 lanes whose every discordant trial favours a: only the 2 all-same-sign flips of 2^4 are
+    # as extreme, however many trials each lane holds (the sign test over 32 trials: 2 / 2^32).
+    lane = np.repeat(np.arange(4), 8)
+    a, b = np.ones(32, bool), np.zeros(32, bool)
+    assert P.clustered_sign_test(a, b, lane) == pytest.approx(2 / 16)
+    assert P.sign_test(a, b)[2] == pytest.approx(2 / 2**32)
+    # Lanes of net counts 3, 1, -1 (observed sum 3): the 8 sign patterns of +-3 +-1 +-1 give
+    # |sum| 5, 3, 3 and 1, each twice, so 6 of 8 are at least as extreme.
+    lane3 = np.array([0, 0, 0, 1, 2])
+    a3 = np.array([True, True, True, True, False])
+    assert P.clustered_sign_test(a3, ~a3 & (lane3 == 2), lane3) == pytest.approx(6 / 8)
+    # Nothing discordant, or the lanes' counts cancel: no evidence either way.
+    assert P.clustered_sign_test(a, a, lane) == 1.0
+    assert P.clustered_sign_test(np.array([1, 0], bool), np.array([0, 1], bool), [0, 1]) == 1.0
+    with pytest.raises(ValueError, match="cluster"):
+        P.clustered_sign_test(a, b, lane[:-1])
+
+
+def test_clustered_sign_test_holds_its_level_where_the_trial_sign_test_does_not():
+    # Monte Carlo under a clustered null: 8 lanes of 32 paired trials, a third of them
+    # discordant; each lane leans to one arm (a fair coin per lane), 85% of its discordant
+    # trials that way. The arms are exchangeable, so a test at 5% should reject 5% at most.
+    rng = np.random.default_rng(0)
+    lanes, per_lane, sims = 8, 32, 600
+    lane = np.repeat(np.arange(lanes), per_lane)
+    rejected = np.zeros(2)
+    for _ in range(sims):
+        lean = rng.random(lanes) < 0.5
+        discordant = rng.random(lane.size) < 1 / 3
+        to_a = np.where(rng.random(lane.size) < 0.85, lean[lane], ~lean[lane])
+        a, b = discordant & to_a, discordant & ~to_a
+        rejected += [P.clustered_sign_test(a, b, lane) < 0.05, P.sign_test(a, b)[2] < 0.05]
+    clustered, trials = rejected / sims
+    assert clustered <= 0.07  # 5% + about 2 Monte Carlo standard errors
+    assert trials > 0.3  # 40%: the trial-level test takes the lanes' lean for an effect
+
+
 def test_rmse_helpers_against_numpy_loops():
     rng = np.random.default_rng(0)
     pred, target = rng.normal(size=(2, 3, 7, 5, 4))
@@ -367,3 +414,45 @@ def test_backward_speed_table_reads_each_class_against_flat_ground():
     assert "| step up | 10 | 0.20 | 0.250 | 0.50 | 0.50 | 0.40 |" in md
     assert "| step down | 0 | 0.00 | | | | |" in md
     assert "| gap | 10 | 0.20 | 0.100 | 0.20 | 0.20 | 0.90 |" in md
+
+
+def test_paired_by_lane_rescores_a_written_evaluation_as_the_cells_do(tmp_path):
+    """benchmarks/paired_by_lane.py, from the trials CSV alone, against the cells it was written from."""
+    from benchmarks.paired_by_lane import paired_row, read_pairs
+    from lf2wb_jax import evaluate as E
+
+    rng = np.random.default_rng(5)
+    protocol = P.get_protocols("P1")[0]
+    n, fwd = 40, protocol.schedule().forward_steps
+    end_fwd = rng.integers(0, fwd, n)
+
+    def arm(fell_forward: np.ndarray, lane: np.ndarray) -> E.Cell:
+        fell_back = ~fell_forward & (rng.random(n) < 0.4)
+        end = np.where(
+            fell_forward, end_fwd, np.where(fell_back, rng.integers(fwd, 2 * fwd, n), 999)
+        )
+        causes = np.where(fell_forward | fell_back, 1, 0)
+        success = (causes == 0) & (rng.random(n) < 0.6)
+        zeros = np.zeros(n)
+        return E.Cell(protocol, 0.2, fwd, success, zeros > 0, zeros.astype(int), causes,
+                      np.zeros((n, 2)), fell_forward, fell_back, zeros, zeros > 0,
+                      np.zeros((n, 4)), end, zeros, lane=lane)  # fmt: skip
+
+    fell_forward = rng.random(n) < 0.2
+    cell = arm(fell_forward, np.arange(n) % 8)
+    cell.zeroed = arm(fell_forward, cell.lane)
+    E.write_trials(tmp_path / "evaluation_trials.csv", [("run", [cell])])
+    (pairs,) = read_pairs(tmp_path).values()
+    row = paired_row(pairs)
+    a, b, p = E.paired_successes(cell)
+    assert (row["memory_only"], row["zeroed_only"], row["p_trials"]) == (a, b, p)
+    assert row["p_lanes"] == E.paired_successes(cell, by_lane=True)[2]
+    sa, sb, sp = E.paired_survival(cell, by_lane=True)
+    assert (row["survived_memory_only"], row["survived_zeroed_only"]) == (sa, sb)
+    assert row["survived_p_lanes"] == sp
+    assert (row["trials"], row["lanes"], row["reached"]) == (n, 8, int((~fell_forward).sum()))
+    # A CSV without the lane column (written before session 31): lanes are trial mod 8.
+    cell.lane = cell.zeroed.lane = None
+    E.write_trials(tmp_path / "evaluation_trials.csv", [("run", [cell])])
+    (old,) = read_pairs(tmp_path).values()
+    np.testing.assert_array_equal(old["lane"], np.arange(n) % 8)
