@@ -445,16 +445,16 @@ def train(
     key = jax.random.PRNGKey(cfg.run.seed)
     if not points:
         lanes = None
-        if cfg.run.init_from is not None and cfg.run.init_curriculum:
-            lanes = source_lanes(Path(cfg.run.init_from), cfg)  # refused before any compile
+        # Read once: the lanes, the parameters and the optimiser all come from this checkpoint.
+        source = None if cfg.run.init_from is None else WarmSource.open(Path(cfg.run.init_from))
+        if source is not None and cfg.run.init_curriculum:
+            lanes = source_lanes(source, cfg)  # refused before any compile
         state = trainer.init(key) if lanes is None else init_on_lanes(trainer, key, lanes)
         start = 0
         if main:  # a fresh run has no history unless warm-started (below)
             (run_dir / HISTORY_FILE).unlink(missing_ok=True)
-        if cfg.run.init_from is not None:
-            warm = _warm_start(
-                state, Path(cfg.run.init_from), cfg.run.init_optimizer, cfg.ppo, cfg.env.control
-            )
+        if source is not None:
+            warm = _warm_start(state, source, cfg.run.init_optimizer, cfg.ppo, cfg.env.control)
             state, source_dir, source_step, carried = warm
             if main:
                 _record_history(run_dir, source_dir, source_step)
@@ -694,24 +694,25 @@ def init_on_lanes(
     return init.lower(key, lanes).compile(trainer.compiler_options)(key, lanes)
 
 
-def source_lanes(source: Path, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
+def source_lanes(source: Path | WarmSource, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
     """The curriculum lanes (level [N], terrain type [N], int32) of the compact checkpoint that
-    `source` (a run dir or checkpoint) resolves to, for `--run.init-curriculum`.
+    `source` (a run dir or checkpoint, or one already opened) resolves to, for
+    `--run.init-curriculum`.
 
     Refused, naming the field, where they would not mean the same lanes in `cfg`: another
     number of envs, levels, terrain types or level difficulties.
     """
-    origin = f"--run.init-curriculum from {source}"
-    source_cfg, _, directory, step = _read_policy(source, None)
-    compact_dir = _compact_dir(directory, step)
-    if compact_dir is None:
+    if not isinstance(source, WarmSource):
+        source = WarmSource.open(Path(source))
+    origin = f"--run.init-curriculum from {source.path}"
+    step, tree = source.step, source.compact
+    if tree is None:
         raise FileNotFoundError(
             f"{origin}: no compact checkpoint of step {step} (it holds the curriculum lanes)"
         )
-    tree = ckpt.restore_compact(compact_dir, None, step=step)[0]
     if "curriculum" not in tree:
         raise ValueError(f"{origin}: its checkpoint of step {step} holds no curriculum lanes")
-    mine, theirs = cfg.env.terrain, source_cfg.env.terrain
+    mine, theirs = cfg.env.terrain, source.cfg.env.terrain
     for name in ("num_levels", "terrain_types", "level_deltas"):
         if getattr(mine, name) != getattr(theirs, name):
             raise ValueError(
@@ -853,67 +854,88 @@ def warm_start(
     default pose or action scale, the policy is re-expressed to command the same joint targets
     (`lf2wb_jax.action_map`).
     """
-    return _warm_start(state, Path(source), optimizer, ppo_cfg, control)[0]
+    return _warm_start(state, WarmSource.open(Path(source)), optimizer, ppo_cfg, control)[0]
+
+
+@dataclass
+class WarmSource:
+    """A warm start's checkpoint, read once: the newest one that reads under `path`, its
+    config, policy tree (parameters, normaliser), directory and step; its compact item (the
+    curriculum lanes, the optimiser) is read on first use, None where it has none."""
+
+    path: Path
+    cfg: TrainConfig
+    policy: Any
+    directory: Path
+    step: int
+
+    @classmethod
+    def open(cls, path: Path) -> WarmSource:
+        """The checkpoint `path` (a run dir or checkpoint) resolves to; raises if none reads."""
+        return cls(path, *_read_policy(path, None))
+
+    @functools.cached_property
+    def compact(self) -> Any | None:
+        """The compact item of this step (its own directory's or the run's compact/), or None."""
+        compact_dir = _compact_dir(self.directory, self.step)
+        if compact_dir is None:
+            return None
+        return ckpt.restore_compact(compact_dir, None, step=self.step)[0]
 
 
 def _warm_start(
     state: ppo.TrainState,
-    source: Path,
+    source: WarmSource,
     optimizer: bool = False,
     ppo_cfg: ppo.PPOConfig | None = None,
     control: ControlConfig | None = None,
 ) -> tuple[ppo.TrainState, Path, int, tuple[str, ...]]:
     """`warm_start`, plus the checkpoint directory and step it read and what it carried over."""
-    source_cfg, tree, directory, step = _read_policy(source, None)
-    params = _match_tree(state.params, tree["params"], "params", str(source))
+    origin, tree = str(source.path), source.policy
+    params = _match_tree(state.params, tree["params"], "params", origin)
     norm = tree["normaliser"]
     normaliser = NormaliserState(
-        count=_match_tree(state.normaliser.count, norm["count"], "normaliser.count", str(source)),
-        mean=_match_tree(state.normaliser.mean, norm["mean"], "normaliser.mean", str(source)),
-        var=_match_tree(state.normaliser.var, norm["var"], "normaliser.var", str(source)),
+        count=_match_tree(state.normaliser.count, norm["count"], "normaliser.count", origin),
+        mean=_match_tree(state.normaliser.mean, norm["mean"], "normaliser.mean", origin),
+        var=_match_tree(state.normaliser.var, norm["var"], "normaliser.var", origin),
     )
     carried: tuple[str, ...] = ("parameters", "normaliser")
     if control is not None:
         moved, moved_norm = action_map.remap_policy(
-            params, normaliser, source_cfg.env.control, control
+            params, normaliser, source.cfg.env.control, control
         )
         if moved is not params:  # the source's action map differs from this run's
-            params = _match_tree(params, moved, "params", str(source))
+            params = _match_tree(params, moved, "params", origin)
             normaliser = normaliser._replace(
-                mean=_match_tree(normaliser.mean, moved_norm.mean, "normaliser.mean", str(source)),
-                var=_match_tree(normaliser.var, moved_norm.var, "normaliser.var", str(source)),
+                mean=_match_tree(normaliser.mean, moved_norm.mean, "normaliser.mean", origin),
+                var=_match_tree(normaliser.var, moved_norm.var, "normaliser.var", origin),
             )
             carried += (REMAPPED,)
     state = state._replace(params=params, normaliser=normaliser)
     if optimizer:
-        state, more = _warm_optimizer(state, directory, step, str(source), ppo_cfg)
+        state, more = _warm_optimizer(state, source, ppo_cfg)
         carried += more
-    return state, directory, step, carried
+    return state, source.directory, source.step, carried
 
 
 def _warm_optimizer(
-    state: ppo.TrainState,
-    directory: Path,
-    step: int,
-    origin: str,
-    ppo_cfg: ppo.PPOConfig | None,
+    state: ppo.TrainState, source: WarmSource, ppo_cfg: ppo.PPOConfig | None
 ) -> tuple[ppo.TrainState, tuple[str, ...]]:
-    """`state` with the Adam moments (and adaptive learning rate) of checkpoint `step`, and the
-    names of what it took.
+    """`state` with the Adam moments (and adaptive learning rate) of the source's checkpoint,
+    and the names of what it took.
 
     They are read from its compact item (a full checkpoint's run has one of the same step
     beside it); without one the optimiser stays fresh, said in one line on stderr.
     """
-    compact_dir = _compact_dir(directory, step)
-    if compact_dir is None:
+    origin, tree = str(source.path), source.compact
+    if tree is None:
         print(
-            f"--init-from {origin}: no compact checkpoint of step {step}, so the optimiser "
-            "starts fresh",
+            f"--init-from {origin}: no compact checkpoint of step {source.step}, so the "
+            "optimiser starts fresh",
             file=sys.stderr,
             flush=True,
         )
         return state, ()
-    tree = ckpt.restore_compact(compact_dir, None, step=step)[0]
     try:
         opt_state = _match_tree(state.opt_state, tree["opt_state"], "opt_state", origin)
     except ValueError as err:

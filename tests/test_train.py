@@ -619,6 +619,35 @@ def test_init_curriculum_needs_init_from_and_a_curriculum(fake_trainer, tmp_path
     assert not (tmp_path / "b" / COMPACT_DIR).exists()
 
 
+def test_a_warm_start_reads_its_source_checkpoint_once(fake_trainer, tmp_path, monkeypatch):
+    """--init-from with --run.init-curriculum and the optimiser: the lanes, the parameters and
+    the Adam moments come from one read of the source's policy and compact items."""
+    from lf2wb_jax.train import WarmSource, _warm_start, source_lanes
+
+    source = train(fake_train_config(tmp_path / "a", **{"run.iterations": 1}), trainer=fake_trainer)
+    reads = {"restore_policy": 0, "restore_compact": 0}
+
+    def counting(name: str):
+        read = getattr(ckpt, name)
+
+        def counted(*args, **kwargs):
+            reads[name] += 1
+            return read(*args, **kwargs)
+
+        return counted
+
+    for name in reads:
+        monkeypatch.setattr(ckpt, name, counting(name))
+    cfg = fake_train_config(tmp_path / "b", **{"run.init_from": str(source)})
+    opened = WarmSource.open(source)
+    with pytest.raises(ValueError, match="holds no curriculum lanes"):  # the fake env has none
+        source_lanes(opened, cfg)
+    state = fake_trainer.init(jax.random.PRNGKey(0))
+    _, _, step, carried = _warm_start(state, opened, True, cfg.ppo, None)
+    assert step == 1 and "optimiser" in carried
+    assert reads == {"restore_policy": 1, "restore_compact": 1}
+
+
 def test_policy_loads_from_a_relative_compact_only_run_dir(fake_trainer, tmp_path, monkeypatch):
     """`python -m lf2wb_jax.evaluate pretrained/deltanet`: a relative path, compact/ only."""
     import shutil
