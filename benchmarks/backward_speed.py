@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--collision", default=None,
         help="roll out with this env.control.collision instead of the run's (feet, feet_shanks, "
-        "all): does the walk back slow where the shanks touch (issue 16)?",
+        "legs, all): does the walk back slow where the shanks touch (issue 16)?",
     )  # fmt: skip
     args = parse_rollout_args(p, argv)
     if not args.settle_s >= 0:

@@ -22,6 +22,8 @@ FOOT_GEOMS: tuple[str, ...] = tuple(f"{leg}_foot" for leg in LEGS)
 TORSO_GEOMS: tuple[str, ...] = ("torso_col1", "torso_col2")
 THIGH_GEOMS: tuple[str, ...] = tuple(f"{leg}_thigh_col" for leg in LEGS)
 SHANK_GEOMS: tuple[str, ...] = tuple(f"{leg}_shank_col" for leg in LEGS)
+# Thigh capsules reaching the knee (collision mode "legs"): the boxes above are mode "all"'s.
+THIGH_CAPSULE_GEOMS: tuple[str, ...] = tuple(f"{leg}_thigh_cap" for leg in LEGS)
 THIGH_BODIES: tuple[str, ...] = tuple(f"{leg}_THIGH" for leg in LEGS)
 SHANK_BODIES: tuple[str, ...] = tuple(f"{leg}_SHANK" for leg in LEGS)
 

@@ -38,7 +38,7 @@ from envs.terrain import (
     lane_start,
 )
 
-COLLISION_MODES: tuple[str, ...] = ("feet", "feet_shanks", "all")
+COLLISION_MODES: tuple[str, ...] = ("feet", "feet_shanks", "legs", "all")
 # Termination causes recorded in info["termination_cause"] (0 while the episode runs). A torso
 # and a thigh on the ground are told apart (thigh_contact, appended so that the older codes keep
 # their numbers), so an evaluation says which of the two ends the walk back.
@@ -148,7 +148,11 @@ class ControlConfig:
     physics_dt: float = 0.005  # s
     n_substeps: int = 4  # physics steps per control step
     # Which robot geoms collide with the terrain in the physics (the rest are detected
-    # geometrically for rewards/termination only): "feet", "feet_shanks" or "all".
+    # geometrically for rewards/termination only): "feet", "feet_shanks", "legs" (feet, shanks
+    # and thigh capsules reaching the knee) or "all" (feet, shanks, thigh and torso boxes).
+    # Training does not end an episode on a thigh (episode.thigh_contact_terminates), so in
+    # "feet_shanks" a thigh passes through a step edge it meets, which walking back the hind
+    # knees lead into; "legs" makes the thighs and knees meet the terrain (docs/env.md).
     collision: str = "feet_shanks"
     # The PD targets at zero action. The Isaac Lab pose on all four legs puts the com 1.5 cm
     # behind the feet's centre; a hind pose of (0, -0.75, 1.3) centres it at the same height
@@ -406,8 +410,10 @@ def build_model(
     hf.userdata = asset["data"]
     spec.geom(C.TERRAIN_GEOM).pos = list(asset["pos"])
     colliding = list(C.FOOT_GEOMS)
-    if collision in ("feet_shanks", "all"):
+    if collision in ("feet_shanks", "legs", "all"):
         colliding += list(C.SHANK_GEOMS)
+    if collision == "legs":
+        colliding += list(C.THIGH_CAPSULE_GEOMS)
     if collision == "all":
         colliding += list(C.TORSO_GEOMS) + list(C.THIGH_GEOMS)
     for name in colliding:

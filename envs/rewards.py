@@ -11,6 +11,16 @@ import jax.numpy as jnp
 
 from envs.constants import STANDING_BASE_HEIGHT
 
+# RewardConfig's fields that are not terms: shape parameters and the clip's settings.
+_SHAPE_FIELDS = (
+    "tracking_sigma",
+    "base_height_target",
+    "soft_dof_pos_limit",
+    "air_time_target",
+    "only_positive_rewards",
+    "unclipped_terms",
+)
+
 
 @dataclass(frozen=True)
 class RewardConfig:
@@ -49,8 +59,19 @@ class RewardConfig:
     soft_dof_pos_limit: float = 0.9  # fraction of the joint range that is free of penalty
     air_time_target: float = 0.25  # s, swing time that earns no air-time reward
     only_positive_rewards: bool = True  # legged_gym's clip of the alive total at 0
+    # Terms added after that clip (`termination` always is). The clip fires on the steps whose
+    # penalties outweigh what tracking earns, which on obstacles are the steps with legs on
+    # step edges (17-19% of the steps of the run kept in session 29): there a second part
+    # touching the terrain cost nothing. ("collision",) keeps the body-contact penalty whole.
+    unclipped_terms: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        terms = [f.name for f in dataclasses.fields(self) if f.name not in _SHAPE_FIELDS]
+        for name in self.unclipped_terms:
+            if name not in terms:
+                raise ValueError(
+                    f"RewardConfig.unclipped_terms: {name!r} is not a reward term ({terms})"
+                )
         if self.tracking_sigma <= 0.0:
             raise ValueError(f"RewardConfig.tracking_sigma must be > 0, got {self.tracking_sigma}")
         if not 0.0 < self.soft_dof_pos_limit <= 1.0:
@@ -64,16 +85,7 @@ class RewardConfig:
 
 
 TERMS: tuple[str, ...] = tuple(
-    f.name
-    for f in dataclasses.fields(RewardConfig)
-    if f.name
-    not in (
-        "tracking_sigma",
-        "base_height_target",
-        "soft_dof_pos_limit",
-        "air_time_target",
-        "only_positive_rewards",
-    )
+    f.name for f in dataclasses.fields(RewardConfig) if f.name not in _SHAPE_FIELDS
 )
 
 
@@ -144,19 +156,26 @@ def term_values(x: RewardInputs, cfg: RewardConfig) -> dict[str, jax.Array]:
     return {k: jnp.asarray(v, jnp.float32) for k, v in values.items()}
 
 
-def alive_total(scaled: dict[str, jax.Array]) -> jax.Array:
-    """Sum [] of every scaled term but `termination`: the step reward before the clip at 0."""
-    return sum(v for k, v in scaled.items() if k != "termination")
+def _after_clip(cfg: RewardConfig | None) -> tuple[str, ...]:
+    return ("termination",) + (() if cfg is None else tuple(cfg.unclipped_terms))
+
+
+def alive_total(scaled: dict[str, jax.Array], cfg: RewardConfig | None = None) -> jax.Array:
+    """Sum [] of every scaled term but `termination` (and `cfg.unclipped_terms`): the part of
+    the step reward that `only_positive_rewards` clips at 0."""
+    after = _after_clip(cfg)
+    return sum(v for k, v in scaled.items() if k not in after)
 
 
 def compute_reward(x: RewardInputs, cfg: RewardConfig) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The step reward [] and each term's scaled contribution (`scale * value * dt`) by name."""
     values = term_values(x, cfg)
     scaled = {k: getattr(cfg, k) * v * x.dt for k, v in values.items()}
-    alive = alive_total(scaled)
+    alive = alive_total(scaled, cfg)
     if cfg.only_positive_rewards:
         alive = jnp.maximum(alive, 0.0)
-    return jnp.asarray(alive + scaled["termination"], jnp.float32), scaled
+    after = sum(scaled[k] for k in _after_clip(cfg))
+    return jnp.asarray(alive + after, jnp.float32), scaled
 
 
 def clipped_to_zero(scaled: dict[str, jax.Array], cfg: RewardConfig) -> jax.Array:
@@ -166,5 +185,5 @@ def clipped_to_zero(scaled: dict[str, jax.Array], cfg: RewardConfig) -> jax.Arra
     whose penalties outweighed what the task paid: the number that told session 6 exploration
     noise was hiding the tracking reward (89% at std 0.84 on random actions).
     """
-    negative = alive_total(scaled) < 0.0
+    negative = alive_total(scaled, cfg) < 0.0
     return jnp.asarray(negative & cfg.only_positive_rewards, jnp.float32)

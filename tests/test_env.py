@@ -95,7 +95,7 @@ def test_mjcf_matches_spec():
 
 
 def test_collision_modes_switch_terrain_contacts(tiny_env):
-    for mode, expect in [("feet", 4), ("feet_shanks", 8), ("all", 8 + 2 + 4)]:
+    for mode, expect in [("feet", 4), ("feet_shanks", 8), ("legs", 8 + 4), ("all", 8 + 2 + 4)]:
         m = lite3.build_model(tiny_env.terrain, mode)
         terrain = m.geom(C.TERRAIN_GEOM).id
         pairs = [
@@ -104,6 +104,46 @@ def test_collision_modes_switch_terrain_contacts(tiny_env):
             if g != terrain and m.geom_contype[g] & m.geom_conaffinity[terrain]
         ]
         assert len(pairs) == expect, mode
+
+
+def test_legs_mode_stops_a_hind_knee_at_a_riser_that_feet_shanks_lets_through():
+    """Backing into a step, the hind knees lead (they sit behind the hind feet): with the knees
+    3 cm into a riser, MuJoCo's collision finds the thigh capsules in it in mode "legs" and
+    nothing of the thighs in "feet_shanks", where a thigh passes through terrain."""
+    from envs.terrain import Terrain
+
+    flat = Terrain(heights=jnp.zeros((41, 41)), origin=(-1.0, -1.0), resolution=0.05)
+    m0 = lite3.build_model(flat, "feet")
+    d0 = mujoco.MjData(m0)
+    d0.qpos[:3], d0.qpos[3:7], d0.qpos[7:] = (
+        (0, 0, C.NOMINAL_BASE_HEIGHT),
+        (1, 0, 0, 0),
+        C.DEFAULT_POSE,
+    )
+    mujoco.mj_kinematics(m0, d0)
+    knees = d0.xpos[[m0.body(f"{leg}_SHANK").id for leg in ("HL", "HR")]]
+    feet = d0.site_xpos[[m0.site(f"{leg}_foot").id for leg in ("HL", "HR")]]
+    assert (knees[:, 0] < feet[:, 0] - 0.1).all()  # the knees are behind the feet
+    # Ground raised behind x = knee + 3 cm, to 5 cm above the knees; the feet stay on the flat.
+    x = -1.0 + 0.05 * np.arange(41)
+    riser = np.where(x < knees[0, 0] + 0.03, knees[0, 2] + 0.05, 0.0)
+    step = Terrain(heights=jnp.asarray(np.tile(riser, (41, 1)), jnp.float32), origin=(-1.0, -1.0),
+                   resolution=0.05)  # fmt: skip
+    touching = {}
+    for mode in ("feet_shanks", "legs"):
+        m = lite3.build_model(step, mode)
+        d = mujoco.MjData(m)
+        d.qpos[:] = d0.qpos
+        mujoco.mj_forward(m, d)
+        terrain = m.geom(C.TERRAIN_GEOM).id
+        touching[mode] = {
+            m.geom(c.geom2 if c.geom1 == terrain else c.geom1).name
+            for c in d.contact[: d.ncon]
+            if terrain in (c.geom1, c.geom2) and c.dist < 0
+        }
+    assert {"HL_thigh_cap", "HR_thigh_cap"} <= touching["legs"]
+    assert not any("thigh" in g for g in touching["feet_shanks"])
+    assert not any(g.startswith("F") for g in touching["legs"])  # the front legs stand clear
 
 
 def test_hfield_matches_terrain(tiny_env):

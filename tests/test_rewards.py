@@ -95,6 +95,34 @@ def test_alive_steps_never_score_below_zero_and_termination_always_costs():
     np.testing.assert_allclose(float(good_dead), float(good) + cfg.termination * DT, rtol=1e-5)
 
 
+def test_unclipped_collision_costs_every_touching_part_where_the_clip_hides_it():
+    # A badly tracking step with legs on the terrain: the clip at 0 makes a second and a third
+    # touching part free; with unclipped_terms = ("collision",) each one costs collision * dt.
+    cfg = rewards.RewardConfig()
+    kept = dataclasses.replace(cfg, unclipped_terms=("collision",))
+    slow = dict(base_lin_vel=jnp.array([0.0, 0.4, 0.0]), action_noise=3.0)
+    totals = {}
+    for name, c in (("clipped", cfg), ("kept", kept)):
+        totals[name] = [
+            float(rewards.compute_reward(_inputs(body_collisions=jnp.float32(n), **slow), c)[0])
+            for n in (1, 2, 3)
+        ]
+    assert totals["clipped"] == [0.0, 0.0, 0.0]
+    np.testing.assert_allclose(np.diff(totals["kept"]), cfg.collision * DT, rtol=1e-5)
+    # The rest is clipped as before: the total is the clipped rest plus the contacts' cost.
+    _, terms = rewards.compute_reward(_inputs(body_collisions=jnp.float32(2.0), **slow), kept)
+    rest = sum(float(v) for k, v in terms.items() if k not in ("collision", "termination"))
+    np.testing.assert_allclose(totals["kept"][1], max(rest, 0.0) + float(terms["collision"]))
+    assert float(rewards.clipped_to_zero(terms, kept)) == float(rest < 0)
+    # A clean, tracking step is unchanged; a name that is no term is refused by name.
+    good = _inputs()
+    assert float(rewards.compute_reward(good, kept)[0]) == float(
+        rewards.compute_reward(good, cfg)[0]
+    )
+    with pytest.raises(ValueError, match="unclipped_terms: 'colision' is not a reward term"):
+        rewards.RewardConfig(unclipped_terms=("colision",))
+
+
 @pytest.mark.parametrize(
     "command",
     [

@@ -4,7 +4,8 @@
   not collide cylinders with heightfields, and its hfield cost grows with each geom's bounding
   radius (see docs/env.md), so only the feet collide with the terrain by default; the torso,
   thigh and shank primitives are class "body_col"/"shank_col" and are switched on or off by
-  envs/lite3.py (EnvConfig.control.collision). No robot geom collides with another robot geom
+  envs/lite3.py (EnvConfig.control.collision); each thigh has a box (mode "all") and a capsule
+  reaching the knee (mode "legs"). No robot geom collides with another robot geom
   (contype 0): self-collision is off.
 
   The terrain heightfield below is a placeholder: envs/lite3.py sizes it and writes its heights
@@ -83,6 +84,9 @@
           <joint name="FL_HipY" class="hipy"/>
           <geom class="visual" type="box" size="0.02 0.0225 0.1" pos="-0.015 0 -0.08"/>
           <geom name="FL_thigh_col" class="body_col" type="box" size="0.02 0.0225 0.1" pos="-0.015 0 -0.08"/>
+          <!-- the thigh as a capsule down to the knee, for collision "legs": capsule-hfield is
+               cheaper than box-hfield (GJK) in MJX, and the box leaves the knee uncovered -->
+          <geom name="FL_thigh_cap" class="shank_col" size="0.022" fromto="-0.015 0 0 -0.005 0 -0.2"/>
           <body name="FL_SHANK" pos="0 0 -0.2">
             <inertial pos="0.0064794 0 -0.12157" mass="0.153" diaginertia="0.00089039 0.00090672 3.1266e-05"/>
             <joint name="FL_Knee" class="knee"/>
@@ -106,6 +110,9 @@
           <joint name="FR_HipY" class="hipy"/>
           <geom class="visual" type="box" size="0.02 0.0225 0.1" pos="-0.015 0 -0.08"/>
           <geom name="FR_thigh_col" class="body_col" type="box" size="0.02 0.0225 0.1" pos="-0.015 0 -0.08"/>
+          <!-- the thigh as a capsule down to the knee, for collision "legs": capsule-hfield is
+               cheaper than box-hfield (GJK) in MJX, and the box leaves the knee uncovered -->
+          <geom name="FR_thigh_cap" class="shank_col" size="0.022" fromto="-0.015 0 0 -0.005 0 -0.2"/>
           <body name="FR_SHANK" pos="0 0 -0.2">
             <inertial pos="0.0064794 0 -0.12157" mass="0.153" diaginertia="0.00089039 0.00090672 3.1266e-05"/>
             <joint name="FR_Knee" class="knee"/>
@@ -129,6 +136,9 @@
           <joint name="HL_HipY" class="hipy"/>
           <geom class="visual" type="box" size="0.02 0.0225 0.1" pos="-0.015 0 -0.08"/>
           <geom name="HL_thigh_col" class="body_col" type="box" size="0.02 0.0225 0.1" pos="-0.015 0 -0.08"/>
+          <!-- the thigh as a capsule down to the knee, for collision "legs": capsule-hfield is
+               cheaper than box-hfield (GJK) in MJX, and the box leaves the knee uncovered -->
+          <geom name="HL_thigh_cap" class="shank_col" size="0.022" fromto="-0.015 0 0 -0.005 0 -0.2"/>
           <body name="HL_SHANK" pos="0 0 -0.2">
             <inertial pos="0.0064794 0 -0.12157" mass="0.153" diaginertia="0.00089039 0.00090672 3.1266e-05"/>
             <joint name="HL_Knee" class="knee"/>
@@ -152,6 +162,9 @@
           <joint name="HR_HipY" class="hipy"/>
           <geom class="visual" type="box" size="0.02 0.0225 0.1" pos="-0.015 0 -0.08"/>
           <geom name="HR_thigh_col" class="body_col" type="box" size="0.02 0.0225 0.1" pos="-0.015 0 -0.08"/>
+          <!-- the thigh as a capsule down to the knee, for collision "legs": capsule-hfield is
+               cheaper than box-hfield (GJK) in MJX, and the box leaves the knee uncovered -->
+          <geom name="HR_thigh_cap" class="shank_col" size="0.022" fromto="-0.015 0 0 -0.005 0 -0.2"/>
           <body name="HR_SHANK" pos="0 0 -0.2">
             <inertial pos="0.0064794 0 -0.12157" mass="0.153" diaginertia="0.00089039 0.00090672 3.1266e-05"/>
             <joint name="HR_Knee" class="knee"/>
