@@ -41,7 +41,8 @@ def training_lanes_cell(
     policy: Any, cfg: E.EvalConfig, level: int, types: Sequence[str], make_env: Any = None
 ) -> E.Cell:
     """`cfg.trials` trials of `cfg`'s first protocol on the run's own training lanes of `level`
-    and `types` (its terrain grid, seed and all), under the evaluation's rule."""
+    and `types` (its terrain grid, seed and all), under the evaluation's rule; `make_env(name,
+    env_config)` as in `evaluate.evaluate_policy`."""
     terrain = policy.config.env.terrain
     unknown = [t for t in types if t not in terrain.terrain_types]
     if unknown:
@@ -53,8 +54,8 @@ def training_lanes_cell(
         policy.config.env, protocol, terrain.deltas, terrain.terrain_types, terrain.seed
     )
     env_cfg = E._thigh_rule(env_cfg, cfg)
-    make_env = make_env or registry.make
-    env = make_env(policy.config.run.env_name, config=env_cfg)
+    make_env = make_env or (lambda name, config: registry.make(name, config=config))
+    env = make_env(policy.config.run.env_name, env_cfg)
     sched = protocol.schedule(env.dt)
     runner = E._Runner(policy, cfg, print, None)
     rollout = runner.compile(env, env_cfg, sched.total_steps, f"{protocol.label}, training lanes")

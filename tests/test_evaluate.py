@@ -333,6 +333,30 @@ def _rmse_with_resets(policy, env, level: int, lanes: np.ndarray, steps: int, re
     return np.asarray(rmse).T
 
 
+def test_training_lanes_walk_the_runs_own_grid(tiny_run_dir):
+    """benchmarks/training_lanes.py: trials on the run's own lanes (its terrain seed, levels and
+    types, the evaluation's thigh rule), cycling the chosen types' lane indices."""
+    from benchmarks.training_lanes import training_lanes_cell
+    from lf2wb_jax.train import load_policy
+
+    policy = load_policy(tiny_run_dir)
+    terrain = policy.config.env.terrain
+    built = []
+    make_env = lambda n, c: built.append(c) or CraftedEnv(c)  # noqa: E731
+    types = terrain.terrain_types[:2]
+    cell = training_lanes_cell(policy, _cfg(trials=4), 0, types, make_env)
+    (env_cfg,) = built
+    assert env_cfg.terrain.seed == terrain.seed and env_cfg.terrain.deltas == terrain.deltas
+    assert env_cfg.terrain.terrain_types == terrain.terrain_types
+    assert env_cfg.episode.thigh_contact_terminates
+    # Crafted lanes: type index 0 succeeds, 1 walks back half the distance.
+    np.testing.assert_array_equal(cell.lane, [0, 1, 0, 1])
+    np.testing.assert_array_equal(cell.success, [True, False, True, False])
+    assert cell.delta == terrain.deltas[0]
+    with pytest.raises(ValueError, match="not among the run's"):
+        training_lanes_cell(policy, _cfg(trials=4), 0, ("moon",), make_env)
+
+
 def test_paired_successes_count_the_discordant_trials_with_a_sign_test():
     cell = lambda kept, zeroed: SimpleNamespace(  # noqa: E731
         success=np.array(kept), zeroed=SimpleNamespace(success=np.array(zeroed))
