@@ -565,7 +565,11 @@ class Lite3Env(Env):
         """
         cfg = self.cfg
         keys = jax.random.split(rng, 6)
-        start = lane_start(cfg.terrain, level, terrain_type)
+        variant = 0
+        if cfg.terrain.variants > 1:  # a key of its own: one variant draws what it drew before
+            k_variant = jax.random.fold_in(rng, 0x5A17)
+            variant = jax.random.randint(k_variant, (), 0, cfg.terrain.variants, jnp.int32)
+        start = lane_start(cfg.terrain, level, terrain_type, variant)
         yaw = jax.random.uniform(
             keys[0], (), minval=-cfg.command.init_yaw, maxval=cfg.command.init_yaw
         )

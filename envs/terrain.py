@@ -76,6 +76,11 @@ class TerrainConfig:
     platform_length: tuple[float, float] = (1.2, 2.4)  # m, flat run between obstacles (uniform)
     border: float = 2.0  # m of flat ground around the grid
     seed: int = 0
+    # Lanes per (level, type), side by side; each episode walks one drawn at reset. With 1 (every
+    # run before session 32) 1024 envs walk 60 layouts from one start, and step 104 of the lineage
+    # passed its own level-2 lanes twice as often as fresh lanes of the same delta
+    # (benchmarks/training_lanes.py). Variant 0 is the lane a 1-variant grid has.
+    variants: int = 1
 
     def __post_init__(self) -> None:
         res = self.resolution
@@ -87,6 +92,7 @@ class TerrainConfig:
                 _is_multiple(value, res), name, value, f"must be a multiple of resolution={res}"
             )
         _require(self.num_levels >= 1, "num_levels", self.num_levels, "must be >= 1")
+        _require(self.variants >= 1, "variants", self.variants, "must be >= 1")
         _require(len(self.terrain_types) >= 1, "terrain_types", self.terrain_types, "is empty")
         for t in self.terrain_types:
             _require(
@@ -160,7 +166,8 @@ class TerrainConfig:
     @property
     def grid_shape(self) -> tuple[int, int]:
         """(n_rows along y, n_cols along x) of the whole grid, in vertices."""
-        n_rows = round((2 * self.border + self.num_types * self.lane_width) / self.resolution) + 1
+        width = self.num_types * self.variants * self.lane_width
+        n_rows = round((2 * self.border + width) / self.resolution) + 1
         n_cols = round((2 * self.border + self.num_levels * self.lane_length) / self.resolution) + 1
         return n_rows, n_cols
 
@@ -294,20 +301,34 @@ def lane_profile(
     return heights.astype(np.float32)
 
 
-def _lane_rng(cfg: TerrainConfig, level: int, type_index: int) -> np.random.Generator:
-    return np.random.default_rng([cfg.seed, level, type_index])
+def _lane_rng(
+    cfg: TerrainConfig, level: int, type_index: int, variant: int = 0
+) -> np.random.Generator:
+    # Variant 0 keeps the seed sequence of grids without variants: their lanes are unchanged.
+    tail = [variant] if variant else []
+    return np.random.default_rng([cfg.seed, level, type_index, *tail])
+
+
+def lane_row(cfg: TerrainConfig, terrain_type: Any, variant: Any = 0) -> Any:
+    """Index (along y) of lane (terrain_type, variant) in the grid's rows of lanes."""
+    return terrain_type * cfg.variants + variant
 
 
 def generate_terrain(cfg: TerrainConfig) -> Terrain:
-    """Build the whole grid: lane (level i, type j) at difficulty cfg.deltas[i], seeded by (seed, i, j)."""
+    """Build the whole grid: lane (level i, type j, variant v) at difficulty cfg.deltas[i], seeded
+    by (seed, i, j) for variant 0 and (seed, i, j, v) for the others."""
     res = cfg.resolution
     n_rows, n_cols = cfg.grid_shape
     heights = np.zeros((n_rows, n_cols), np.float32)
     b, nl, nw = _snap(cfg.border, res), _snap(cfg.lane_length, res), _snap(cfg.lane_width, res)
     for i, delta in enumerate(cfg.deltas):
         for j, name in enumerate(cfg.terrain_types):
-            prof = lane_profile(cfg, delta, name, _lane_rng(cfg, i, j))
-            heights[b + j * nw : b + (j + 1) * nw, b + i * nl : b + (i + 1) * nl] = prof[None, :]
+            for v in range(cfg.variants):
+                prof = lane_profile(cfg, delta, name, _lane_rng(cfg, i, j, v))
+                r = lane_row(cfg, j, v)
+                heights[b + r * nw : b + (r + 1) * nw, b + i * nl : b + (i + 1) * nl] = prof[
+                    None, :
+                ]
     return Terrain(heights=jnp.asarray(heights), origin=(0.0, 0.0), resolution=float(res))
 
 
@@ -325,19 +346,27 @@ def single_lane_config(
     if not 0.0 <= delta <= 1.0:
         raise ValueError(f"delta={delta!r}: must be in [0, 1]")
     return dataclasses.replace(
-        cfg, num_levels=1, terrain_types=(terrain_type,), level_deltas=(float(delta),), seed=seed
+        cfg,
+        num_levels=1,
+        terrain_types=(terrain_type,),
+        level_deltas=(float(delta),),
+        seed=seed,
+        variants=1,
     )
 
 
-def lane_start(cfg: TerrainConfig, level: jax.Array, terrain_type: jax.Array) -> jax.Array:
-    """Start pose (x, y, ground z) [..., 3] on the pad of lane (level, type index); jittable.
+def lane_start(
+    cfg: TerrainConfig, level: jax.Array, terrain_type: jax.Array, variant: jax.Array | int = 0
+) -> jax.Array:
+    """Start pose (x, y, ground z) [..., 3] on the pad of lane (level, type index, variant);
+    jittable.
 
     The pad is flat at z = 0, the robot faces +x, centred across the lane.
     """
     level = jnp.asarray(level, jnp.float32)
-    terrain_type = jnp.asarray(terrain_type, jnp.float32)
+    row = jnp.asarray(lane_row(cfg, jnp.asarray(terrain_type), jnp.asarray(variant)), jnp.float32)
     x = cfg.border + level * cfg.lane_length + cfg.start_x
-    y = cfg.border + (terrain_type + 0.5) * cfg.lane_width
+    y = cfg.border + (row + 0.5) * cfg.lane_width
     return jnp.stack([x, y, jnp.zeros_like(x)], axis=-1)
 
 

@@ -216,6 +216,7 @@ def protocol_env_config(
         terrain_types=tuple(terrain_types),
         protocol_forward_s=max(terrain.protocol_forward_s, protocol.forward_s),
         seed=seed,
+        variants=1,  # an evaluation's lanes are its own: one per (delta, lane) it asks for
     )
     # A protocol's phases are its own, whatever lengths the run trained with.
     command = dataclasses.replace(

@@ -658,3 +658,22 @@ def test_registry_overrides_reach_the_config():
     assert (
         envs.default_config().command.t_forward == 10.0 == envs.default_config().command.t_backward
     )
+
+
+@pytest.mark.slow
+def test_resets_draw_the_lane_variant_and_start_on_its_pad():
+    """With terrain.variants = 3, reset_on_lane starts each episode on one of its (level, type)'s
+    three lanes, drawn per reset, on that lane's pad (variants = 1 draws no key: the other
+    tests' resets are those of grids before variants)."""
+    env = envs.make(config=envs.tiny_config(), **{"terrain.variants": 3})
+    terrain = env.cfg.terrain
+    reset = jax.jit(
+        jax.vmap(lambda k: env.reset_on_lane(k, jnp.int32(1), jnp.int32(2), jnp.int32(0), False))
+    )
+    qpos = np.asarray(reset(jax.random.split(jax.random.PRNGKey(3), 24)).pipeline_state.qpos)
+    rows = (qpos[:, 1] - terrain.border) / terrain.lane_width - 0.5
+    np.testing.assert_allclose(rows, np.round(rows), atol=1e-5)
+    assert set(np.round(rows).astype(int)) == {6, 7, 8}  # type 2's three lanes
+    from envs.terrain import lane_start
+
+    np.testing.assert_allclose(qpos[:, 0], np.asarray(lane_start(terrain, 1, 2))[0], atol=1e-5)

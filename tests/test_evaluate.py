@@ -336,7 +336,7 @@ def _rmse_with_resets(policy, env, level: int, lanes: np.ndarray, steps: int, re
 def test_training_lanes_walk_the_runs_own_grid(tiny_run_dir):
     """benchmarks/training_lanes.py: trials on the run's own lanes (its terrain seed, levels and
     types, the evaluation's thigh rule), cycling the chosen types' lane indices."""
-    from benchmarks.training_lanes import training_lanes_cell
+    from benchmarks.training_lanes import pooled, training_lanes_cell
     from lf2wb_jax.train import load_policy
 
     policy = load_policy(tiny_run_dir)
@@ -353,6 +353,12 @@ def test_training_lanes_walk_the_runs_own_grid(tiny_run_dir):
     np.testing.assert_array_equal(cell.lane, [0, 1, 0, 1])
     np.testing.assert_array_equal(cell.success, [True, False, True, False])
     assert cell.delta == terrain.deltas[0]
+    # Another terrain seed: the same grid, other lanes; pooled, the lanes stay apart.
+    other = training_lanes_cell(policy, _cfg(trials=4), 0, types, make_env, terrain_seed=5)
+    assert built[-1].terrain.seed == 5 and built[-1].terrain.deltas == terrain.deltas
+    both = pooled([cell, other])
+    assert both.n == 8 and np.unique(both.lane).size == 4
+    np.testing.assert_array_equal(both.success, np.concatenate([cell.success, other.success]))
     with pytest.raises(ValueError, match="not among the run's"):
         training_lanes_cell(policy, _cfg(trials=4), 0, ("moon",), make_env)
 

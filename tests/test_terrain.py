@@ -210,6 +210,39 @@ def test_lane_start_is_on_the_pad_of_its_lane(tiny_terrain_cfg, tiny_terrain):
         assert np.abs(z).max() == pytest.approx(0.8 * delta, abs=1e-5)
 
 
+def test_variants_add_lanes_beside_the_ones_a_grid_without_them_has(tiny_terrain_cfg):
+    """terrain.variants: lanes of one (level, type) side by side; variant 0 is the 1-variant
+    grid's lane (so a run's old grid is unchanged), the others are other draws of that lane."""
+    cfg = tiny_terrain_cfg
+    one = np.asarray(tr.generate_terrain(cfg).heights)
+    three_cfg = dataclasses.replace(cfg, variants=3)
+    three = np.asarray(tr.generate_terrain(three_cfg).heights)
+    assert three.shape[1] == one.shape[1]
+    assert three.shape[0] - 1 == 3 * (one.shape[0] - 1) - 4 * round(cfg.border / cfg.resolution)
+    levels, types = np.meshgrid(np.arange(cfg.num_levels), np.arange(cfg.num_types), indexing="ij")
+    for v in range(3):
+        start = np.asarray(tr.lane_start(three_cfg, levels, types, v))
+        np.testing.assert_allclose(
+            start[..., 1], cfg.border + (3 * types + v + 0.5) * cfg.lane_width, atol=1e-5
+        )
+    base = np.asarray(tr.lane_start(cfg, levels, types))
+    nl, res = round(cfg.lane_length / cfg.resolution), cfg.resolution
+
+    def profile(h, start_xy):
+        r, c = np.round(np.asarray(start_xy) / res).astype(int)
+        return h[r, c : c + nl - round(cfg.start_x / res)]
+
+    j = cfg.terrain_types.index("steps")
+    for i in range(cfg.num_levels):
+        np.testing.assert_array_equal(
+            profile(three, np.asarray(tr.lane_start(three_cfg, i, j, 0))[[1, 0]]),
+            profile(one, base[i, j, [1, 0]]),
+        )
+        other = profile(three, np.asarray(tr.lane_start(three_cfg, i, j, 1))[[1, 0]])
+        assert not np.array_equal(other, profile(one, base[i, j, [1, 0]]))
+        assert np.abs(other).max() == pytest.approx(0.8 * cfg.deltas[i], abs=1e-5)
+
+
 def test_paper_preset_fits_the_longest_protocol():
     cfg = tr.TerrainConfig()
     tr.check_lane_fits(cfg, 30.0, 1.0)
@@ -230,6 +263,7 @@ def test_paper_preset_fits_the_longest_protocol():
         ({"pit_depth": 0.5}, "pit_depth"),
         ({"terrain_types": ("flat", "lava")}, "terrain_types"),
         ({"lane_width": 1.01}, "lane_width"),
+        ({"variants": 0}, "variants"),
     ],
 )
 def test_bad_config_names_the_field(kwargs, field):
