@@ -220,6 +220,15 @@ class EpisodeConfig:
     # episodes short as the robot sat back, before it tipped over (docs/training.md, session 6).
     # Evaluation protocols set it (protocols.protocol_env_config): success means no thigh contact.
     thigh_contact_terminates: bool = False
+    # A training batch's first episodes (a run's start and a resumed run's:
+    # `VmapWrapper.stagger_first_episodes`, which ppo.init_state calls) each last a random share
+    # u ~ U(0, 1) of their phases (forward ceil(u n_f), backward floor(u n_b) control steps), as
+    # rsl_rl's runner draws legged_gym's first episode lengths (init_at_random_ep_len). Without
+    # it every env started at step 0 and, most episodes timing out, the batch switched and reset
+    # together from then on: rollout windows alternated between forward- and backward-heavy
+    # (session 32's review). A shortened episode does not move its env's curriculum level.
+    # Evaluation builds its own trials from step 0 and never staggers.
+    stagger_first: bool = True
 
     def __post_init__(self) -> None:
         for name in ("max_roll", "max_pitch", "fall_depth", "fall_window"):
@@ -310,11 +319,40 @@ def episode_durations(schedule: jax.Array, cfg: EnvConfig) -> jax.Array:
     t_forward that is not a whole number of steps keeps its value).
     """
     schedule = jnp.asarray(schedule)
+    steps = phase_steps(schedule)
+    seconds = steps.astype(jnp.float32) * jnp.float32(cfg.control.dt)
     if not cfg.command.varied:
+        # A staggered first episode (EpisodeConfig.stagger_first) is shorter than the config's.
         c = cfg.command
-        return jnp.broadcast_to(jnp.array([c.t_forward, c.t_backward], jnp.float32), schedule.shape)
-    steps = jnp.stack([schedule[..., 0], schedule[..., 1] - schedule[..., 0]], -1)
-    return steps.astype(jnp.float32) * jnp.float32(cfg.control.dt)
+        full = jnp.array(cfg._steps((c.t_forward, c.t_backward)), jnp.int32)
+        exact = jnp.array([c.t_forward, c.t_backward], jnp.float32)
+        return jnp.where(steps == full, exact, seconds)
+    return seconds
+
+
+def phase_steps(schedule: jax.Array) -> jax.Array:
+    """(forward, backward) phase lengths [..., 2] in control steps from schedules [..., 2]."""
+    schedule = jnp.asarray(schedule)
+    return jnp.stack([schedule[..., 0], schedule[..., 1] - schedule[..., 0]], -1)
+
+
+def stagger_schedule(key: jax.Array, schedule: jax.Array) -> jax.Array:
+    """A first episode's schedule [2] int32: both phases of `schedule` [2] cut to a share u ~
+    U(0, 1) (forward ceil(u n_f) >= 1 steps, backward floor(u n_b)), so the commanded backward
+    distance stays within the forward one (`CommandConfig.backward_within_forward`)."""
+    n = phase_steps(schedule).astype(jnp.float32)
+    u = jax.random.uniform(key, ())
+    fwd = jnp.clip(jnp.ceil(u * n[0]), 1.0, n[0]).astype(jnp.int32)
+    bwd = jnp.floor(u * n[1]).astype(jnp.int32)
+    return jnp.stack([fwd, fwd + bwd]).astype(jnp.int32)
+
+
+def full_length(schedule: jax.Array, cfg: EnvConfig) -> jax.Array:
+    """Whether episodes of schedules [..., 2] have phases at least the config's shortest (bool
+    [...]): False only for a staggered first episode, which does not move the curriculum."""
+    c = cfg.command
+    low = jnp.array(cfg._steps((c.t_forward, c.t_backward)), jnp.int32)
+    return jnp.all(phase_steps(schedule) >= low, axis=-1)
 
 
 def sample_speeds(
@@ -626,6 +664,19 @@ class Lite3Env(Env):
         if render:
             state = self.depth_refresh(state)
         return state
+
+    def stagger(self, key: jax.Array, state: State) -> State:
+        """A fresh episode's `state` with its phases cut to a random share (`stagger_schedule`):
+        a batch's first episode under EpisodeConfig.stagger_first; the critic's clock follows."""
+        info = dict(state.info)
+        info["schedule"] = stagger_schedule(key, info["schedule"])
+        clock = self._episode_clock(info["step"], info["schedule"])
+
+        def with_clock(obs: dict) -> dict:
+            return {**obs, "privileged": {**obs["privileged"], "episode_clock": clock}}
+
+        info["final_obs"] = with_clock(info["final_obs"])
+        return state.replace(obs=with_clock(state.obs), info=info)
 
     def physics_step(self, state: State, action: jax.Array) -> State:
         """Everything of `step` except the depth frame (which keeps its old value)."""

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from brax.envs.base import State, Wrapper
 
 from envs.curriculum import CurriculumState, init_curriculum, update_curriculum
-from envs.lite3 import Lite3Env, episode_durations
+from envs.lite3 import Lite3Env, episode_durations, full_length
 
 
 def _where(done: jax.Array, new: Any, old: Any) -> Any:
@@ -77,6 +77,15 @@ class VmapWrapper(Wrapper):
         return jax.vmap(lambda k, lv, ty, c: env.reset_on_lane(k, lv, ty, c, render=True))(
             jax.random.split(rng, self.batch_size), level, terrain_type, clock
         )
+
+    def stagger_first_episodes(self, rng: jax.Array, state: State) -> State:
+        """A freshly reset batch whose episodes each last a random share of their phases
+        (`Lite3Env.stagger`) where EpisodeConfig.stagger_first (else `state` as it is): the
+        trainer's start, so the batch does not time out and switch in step from then on."""
+        env = self.env
+        if not env.cfg.episode.stagger_first:
+            return state
+        return jax.vmap(env.stagger)(jax.random.split(rng, self.batch_size), state)
 
     def step(self, state: State, action: jax.Array) -> State:
         """One control step for the whole batch; depth rendered only on the shared 10 Hz tick."""
@@ -138,9 +147,11 @@ class AutoResetWrapper(Wrapper):
         )
         # Over all N (cheap, elementwise): the curriculum's random top-level draw is one
         # [N]-shaped randint, so each env's lane is the same whichever reset path runs.
+        # A staggered first episode (shorter than any the config draws) leaves its level alone.
+        counted = done & full_length(info["schedule"], env.cfg)
         lanes = update_curriculum(
             CurriculumState(info["curriculum"]["level"], info["curriculum"]["terrain_type"]),
-            done,
+            counted,
             frac[:, 0],
             frac[:, 1],
             k_cur,

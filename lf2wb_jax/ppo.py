@@ -1076,10 +1076,15 @@ def init_state(
     """A fresh TrainState for `cfg.num_envs` environments (global, unsharded computation).
 
     `lanes` = (level [N], terrain_type [N]) starts every env on that curriculum lane (the env's
-    `reset_on_lanes`; a resumed compact checkpoint) instead of the initial distribution.
+    `reset_on_lanes`; a resumed compact checkpoint) instead of the initial distribution. An env
+    with `stagger_first_episodes` (the Lite3 stack) then cuts each first episode to a random
+    share of its phases, so time-outs and switches do not stay in step across the batch.
     """
     k_env, k_params, k_act, k_rng = jax.random.split(rng, 4)
     env_state = env.reset(k_env) if lanes is None else env.reset_on_lanes(k_env, *lanes)
+    if hasattr(env, "stagger_first_episodes"):  # the Lite3 stack (a test's fake env has none)
+        # A key of its own, so the episodes and every other draw are what they were without.
+        env_state = env.stagger_first_episodes(jax.random.fold_in(k_env, 0x57A6), env_state)
     n = cfg.num_envs
     lead = jax.tree.leaves(env_state)[0].shape[0]
     if lead != n:

@@ -19,6 +19,7 @@ import envs
 from envs import constants as C
 from envs import lite3, randomize, rewards
 from envs.depth import camera_pose, render_depth
+from envs.wrappers import VmapWrapper
 
 pytestmark = pytest.mark.slow
 
@@ -405,6 +406,80 @@ def test_each_episode_switches_and_ends_on_its_own_schedule(tiny_env_batch, fres
     np.testing.assert_allclose(
         np.asarray(out.obs["privileged"]["episode_clock"])[[0, 1, 3]], clock, atol=1e-6
     )
+
+
+def test_staggered_schedules_cut_both_phases_by_one_share():
+    """A first episode's phases are one draw u of the full ones (forward ceil(u n_f) >= 1,
+    backward floor(u n_b)): episode ends spread over the whole episode, and the commanded
+    backward distance stays within the forward one at every draw."""
+    full = jnp.array([500, 1000], jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(3), 4000)
+    sched = np.asarray(jax.vmap(lambda k: lite3.stagger_schedule(k, full))(keys))
+    fwd, bwd = sched[:, 0], sched[:, 1] - sched[:, 0]
+    assert sched.dtype == np.int32 and fwd.min() >= 1 and fwd.max() <= 500 and bwd.max() <= 500
+    assert np.all(bwd <= fwd) and np.all(fwd - bwd <= 1)  # one share: ceil and floor of u n
+    # The end step is about uniform over [1, 1000]: deciles of 400 +- 5 sigma.
+    counts = np.histogram(sched[:, 1], bins=10, range=(0, 1000))[0]
+    assert np.all(np.abs(counts - 400) < 5 * np.sqrt(400 * 0.9)), counts
+    # Unequal phases keep their ratio: 300 forward and 100 back.
+    other = np.asarray(jax.vmap(lambda k: lite3.stagger_schedule(k, jnp.array([300, 400])))(keys))
+    f, b = other[:, 0], other[:, 1] - other[:, 0]
+    assert np.all(3 * b <= f) and np.all(f - 3 * b <= 3)
+
+
+def test_staggered_first_episodes_keep_their_clock_and_speeds_and_leave_the_curriculum(
+    tiny_env_batch, fresh
+):
+    """The trainer's start (`stagger_first_episodes`): shortened schedules, the critic's clock
+    and the commanded distances read from them, and a shortened episode that times out having
+    covered all it was asked keeps its level where a full one is promoted."""
+    env, train_env = tiny_env_batch.env, tiny_env_batch.train_env
+    fwd, total = env.cfg.forward_steps, env.cfg.episode_steps
+    assert env.cfg.episode.stagger_first  # on by default
+    s = jax.jit(train_env.stagger_first_episodes)(jax.random.PRNGKey(4), fresh)
+    sched = np.asarray(s.info["schedule"])
+    assert np.all(sched[:, 1] < total) and len(set(sched[:, 1])) == 4, sched
+    # Everything but the schedule and the clock is the reset's.
+    for k in ("speeds", "start", "curriculum", "step"):
+        for a, b in zip(jax.tree.leaves(s.info[k]), jax.tree.leaves(fresh.info[k]), strict=True):
+            np.testing.assert_array_equal(a, b)
+    clock = np.stack([0 * sched[:, 0], sched[:, 0] / fwd, sched[:, 1] / total], -1)
+    np.testing.assert_allclose(np.asarray(s.obs["privileged"]["episode_clock"]), clock, atol=1e-6)
+    # The commanded distances (what progress is a share of) are this episode's: within the
+    # forward one walking back, and the config's exact seconds for a full schedule.
+    secs = np.asarray(lite3.episode_durations(s.info["schedule"], env.cfg))
+    np.testing.assert_allclose(secs, lite3.phase_steps(sched) * env.cfg.control.dt, rtol=1e-6)
+    dist = np.asarray(fresh.info["speeds"]) * secs
+    assert np.all(dist[:, 1] <= dist[:, 0] + 1e-6), dist
+    np.testing.assert_array_equal(
+        lite3.episode_durations(jnp.array([fwd, total]), env.cfg),
+        [env.cfg.command.t_forward, env.cfg.command.t_backward],
+    )
+    off = dataclasses.replace(env.cfg.episode, stagger_first=False)
+    off_env = VmapWrapper(
+        lite3.Lite3Env(dataclasses.replace(env.cfg, episode=off)), tiny_env_batch.batch
+    )
+    assert off_env.stagger_first_episodes(jax.random.PRNGKey(4), fresh) is fresh
+    # Envs 0-1 staggered, 2-3 full; each at its last step having covered every commanded metre.
+    sched = np.where(np.arange(4)[:, None] < 2, sched, [[fwd, total]])
+    level = np.asarray(fresh.info["curriculum"]["level"])
+    level = np.minimum(level, env.cfg.terrain.num_levels - 2)  # room to be promoted
+    info = dict(
+        fresh.info,
+        schedule=jnp.asarray(sched, jnp.int32),
+        step=jnp.asarray(sched[:, 1] - 1, jnp.int32),
+        phase=jnp.ones(4, jnp.int32),
+        forward_progress=jnp.full(4, 100.0, jnp.float32),
+        backward_progress=jnp.full(4, 100.0, jnp.float32),
+        curriculum=dict(fresh.info["curriculum"], level=jnp.asarray(level, jnp.int32)),
+    )
+    out = tiny_env_batch.step(fresh.replace(info=info), jnp.zeros((4, 12)))
+    np.testing.assert_array_equal(np.asarray(out.done), [1, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(out.info["truncation"]), [1, 1, 1, 1])
+    new_level = np.asarray(out.info["curriculum"]["level"])
+    np.testing.assert_array_equal(new_level, level + [0, 0, 1, 1])
+    # Their next episodes are full ones.
+    np.testing.assert_array_equal(np.asarray(out.info["schedule"]), [[fwd, total]] * 4)
 
 
 # ------------------------------------------------------------------------------------ flags

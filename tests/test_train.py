@@ -267,13 +267,17 @@ def test_real_tiny_trainer_runs_and_loads(tiny_trainer, tmp_path):
     # loaded policy's deterministic action at each step must be the rollout's action mean.
     state, _ = ckpt.restore(run_dir / CHECKPOINT_DIR, tiny_trainer.init(jax.random.PRNGKey(1)))
     env, nets = tiny_trainer.env, tiny_trainer.nets
-    # Envs 0-3 time out at window steps 1-4, so the window holds auto-resets and blank frames.
+    # Envs 0-3 time out at window steps 1-4 (on full schedules: a first episode may still be
+    # a staggered one), so the window holds auto-resets and blank frames.
     info = state.env_state.info
     ends = jnp.arange(cfg.ppo.num_envs)
     step = jnp.where(ends < 4, cfg.env.episode_steps - 1 - ends, info["step"]).astype(
         info["step"].dtype
     )
-    state = state._replace(env_state=state.env_state.replace(info=dict(info, step=step)))
+    full = jnp.array([cfg.env.forward_steps, cfg.env.episode_steps], info["schedule"].dtype)
+    schedule = jnp.where((ends < 4)[:, None], full, info["schedule"])
+    info = dict(info, step=step, schedule=schedule)
+    state = state._replace(env_state=state.env_state.replace(info=info))
 
     def replay(s):
         _, window, _ = ppo.collect_window(cfg.ppo, env, nets, s)
@@ -555,6 +559,19 @@ def test_compact_restore_restarts_envs_on_their_saved_lanes(tiny_trainer, tmp_pa
     np.testing.assert_allclose(info["start"], starts, atol=1e-6)
     for x, y in zip(jax.tree.leaves(restored.params), jax.tree.leaves(state.params), strict=True):
         np.testing.assert_array_equal(x, y)
+
+
+def test_a_run_starts_its_envs_on_staggered_first_episodes(tiny_trainer):
+    """ppo.init_state through the Lite3 stack: every env's first episode is cut to its own
+    share of the phases (EpisodeConfig.stagger_first), at no change to the lanes or the rest."""
+    cfg = tiny_trainer.cfg
+    info = tiny_trainer.init(jax.random.PRNGKey(0)).env_state.info
+    sched = np.asarray(info["schedule"])
+    n_f, total = cfg.env.forward_steps, cfg.env.episode_steps
+    assert np.all(sched[:, 1] < total) and len(np.unique(sched[:, 1])) >= cfg.ppo.num_envs - 1
+    f, b = sched[:, 0], sched[:, 1] - sched[:, 0]
+    assert np.all(f >= 1) and np.all(b * n_f <= f * (total - n_f))
+    assert np.all(np.asarray(info["step"]) == 0)
 
 
 @pytest.mark.slow
