@@ -315,19 +315,23 @@ def sample_episode_command(
 def episode_durations(schedule: jax.Array, cfg: EnvConfig) -> jax.Array:
     """(forward, backward) phase lengths [..., 2] in s from schedules [..., 2] (control steps).
 
-    With fixed phases, the config's seconds exactly (as before phases could be drawn: a
-    t_forward that is not a whole number of steps keeps its value).
+    With fixed phases, the config's seconds exactly for a full schedule (as before phases could
+    be drawn: a t_forward that is not a whole number of steps keeps its value), the steps' for
+    a staggered first episode (EpisodeConfig.stagger_first), which is shorter.
     """
-    schedule = jnp.asarray(schedule)
     steps = phase_steps(schedule)
     seconds = steps.astype(jnp.float32) * jnp.float32(cfg.control.dt)
     if not cfg.command.varied:
-        # A staggered first episode (EpisodeConfig.stagger_first) is shorter than the config's.
         c = cfg.command
-        full = jnp.array(cfg._steps((c.t_forward, c.t_backward)), jnp.int32)
         exact = jnp.array([c.t_forward, c.t_backward], jnp.float32)
-        return jnp.where(steps == full, exact, seconds)
+        return jnp.where(steps == _shortest_steps(cfg), exact, seconds)
     return seconds
+
+
+def _shortest_steps(cfg: EnvConfig) -> jax.Array:
+    """The config's shortest (forward, backward) phases [2] int32, in control steps."""
+    c = cfg.command
+    return jnp.array(cfg._steps((c.t_forward, c.t_backward)), jnp.int32)
 
 
 def phase_steps(schedule: jax.Array) -> jax.Array:
@@ -344,15 +348,13 @@ def stagger_schedule(key: jax.Array, schedule: jax.Array) -> jax.Array:
     u = jax.random.uniform(key, ())
     fwd = jnp.clip(jnp.ceil(u * n[0]), 1.0, n[0]).astype(jnp.int32)
     bwd = jnp.floor(u * n[1]).astype(jnp.int32)
-    return jnp.stack([fwd, fwd + bwd]).astype(jnp.int32)
+    return jnp.stack([fwd, fwd + bwd])
 
 
 def full_length(schedule: jax.Array, cfg: EnvConfig) -> jax.Array:
     """Whether episodes of schedules [..., 2] have phases at least the config's shortest (bool
     [...]): False only for a staggered first episode, which does not move the curriculum."""
-    c = cfg.command
-    low = jnp.array(cfg._steps((c.t_forward, c.t_backward)), jnp.int32)
-    return jnp.all(phase_steps(schedule) >= low, axis=-1)
+    return jnp.all(phase_steps(schedule) >= _shortest_steps(cfg), axis=-1)
 
 
 def sample_speeds(

@@ -78,8 +78,9 @@ class TerrainConfig:
     seed: int = 0
     # Lanes per (level, type), side by side; each episode walks one drawn at reset. With 1 (every
     # run before session 32) 1024 envs walk 60 layouts from one start, and step 104 of the lineage
-    # passed its own level-2 lanes twice as often as fresh lanes of the same delta
-    # (benchmarks/training_lanes.py). Variant 0 is the lane a 1-variant grid has.
+    # passed its own two level-2 lanes at P1 in 48% of trials, the same grid from four other
+    # seeds in 14%, fresh lanes in 8% (benchmarks/training_lanes.py, docs/training.md session
+    # 33). Variant 0 is the lane a 1-variant grid has.
     variants: int = 1
 
     def __post_init__(self) -> None:
