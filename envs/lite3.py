@@ -397,6 +397,21 @@ def touchdowns(
     return (air_time > 0.0) & down, swing, swing * ~down
 
 
+def foot_contacts(
+    geom: jax.Array,
+    dist: jax.Array,
+    normal_z: jax.Array,
+    foot_geoms: jax.Array,
+    stumble_normal_z: float,
+) -> tuple[jax.Array, jax.Array]:
+    """Each foot touching [F] and stumbling [F] (touching with |n_z| < stumble_normal_z), from
+    the contacts' geom pairs [C, 2], distances [C] (m; < 1e-3 counts) and normals' z [C]."""
+    is_foot = (geom[None, :, 0] == foot_geoms[:, None]) | (geom[None, :, 1] == foot_geoms[:, None])
+    touching = is_foot & (dist < 1e-3)[None, :]
+    steep = (jnp.abs(normal_z) < stumble_normal_z)[None, :]
+    return jnp.any(touching, axis=1), jnp.any(touching & steep, axis=1)
+
+
 def episode_end(
     torso_hit: jax.Array,
     thigh_hit: jax.Array,
@@ -898,13 +913,13 @@ class Lite3Env(Env):
     def _foot_contacts(self, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
         """Foot touching the terrain [4] and foot pressing a near-vertical face [4] (stumble)."""
         con = data._impl.contact
-        active = con.dist < 1e-3
-        is_foot = (con.geom[:, 1][None, :] == self._foot_geoms[:, None]) | (
-            con.geom[:, 0][None, :] == self._foot_geoms[:, None]
+        return foot_contacts(
+            con.geom,
+            con.dist,
+            con.frame[:, 0, 2],
+            self._foot_geoms,
+            self.cfg.rewards.stumble_normal_z,
         )
-        touching = is_foot & active[None, :]
-        steep = jnp.abs(con.frame[:, 0, 2]) < 0.5  # contact normal within 60 deg of horizontal
-        return jnp.any(touching, axis=1), jnp.any(touching & steep[None, :], axis=1)
 
     def _body_contacts(self, data: mjx.Data) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Torso [], thigh [4] and shank [4] touching the terrain, from probe points on their geoms."""

@@ -17,6 +17,7 @@ _SHAPE_FIELDS = (
     "base_height_target",
     "soft_dof_pos_limit",
     "air_time_target",
+    "stumble_normal_z",
     "only_positive_rewards",
     "unclipped_terms",
 )
@@ -58,6 +59,12 @@ class RewardConfig:
     base_height_target: float = STANDING_BASE_HEIGHT  # m above the terrain under the base
     soft_dof_pos_limit: float = 0.9  # fraction of the joint range that is free of penalty
     air_time_target: float = 0.25  # s, swing time that earns no air-time reward
+    # A foot contact stumbles when its normal's vertical part |n_z| is below this: 0.5 is a
+    # normal within 60 deg of horizontal. The hfield's step faces are one-cell ramps (79 deg at
+    # 0.267 m over 0.05 m), so at 0.5 a foot on a step's lip that grazes the ramp prism counts,
+    # which is the placement climbing needs; legged_gym's test (horizontal force > 5x the
+    # vertical) is |n_z| < 0.2 (within about 11 deg of horizontal). docs/reviews/session32_env.md
+    stumble_normal_z: float = 0.5
     only_positive_rewards: bool = True  # legged_gym's clip of the alive total at 0
     # Terms added after that clip (`termination` always is). The clip fires on the steps whose
     # penalties outweigh what tracking earns, which on obstacles are the steps with legs on
@@ -67,6 +74,10 @@ class RewardConfig:
 
     def __post_init__(self) -> None:
         terms = [f.name for f in dataclasses.fields(self) if f.name not in _SHAPE_FIELDS]
+        if not 0.0 <= self.stumble_normal_z <= 1.0:
+            raise ValueError(
+                f"rewards.stumble_normal_z must be in [0, 1], got {self.stumble_normal_z!r}"
+            )
         for name in self.unclipped_terms:
             if name not in terms:
                 raise ValueError(

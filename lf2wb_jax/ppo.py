@@ -125,6 +125,12 @@ class PPOConfig:
     # then move the policy (`ppo/kl_replay_bounded`) about 10x less (0.02 against 0.17-0.24 on
     # the H100 from iteration 241; session 24), the lineage's setting since then.
     estimator_learning_rate: float | None = 1e-3
+    # The critic's own fixed learning rate (None: it follows the actor's adaptive one, as rsl_rl
+    # does). The adaptive rate answers the actor's KL, and at 1e-4-4e-4 (steps 90-104) the critic
+    # did not lower its error on its own targets within an update (`loss/value` over
+    # `advantage_std_raw`^2 stayed 0.96-1.04; docs/reviews/session32_ppo.md item 4). Brax's PPO
+    # steps actor and critic at one fixed rate; `ppo/value_explained_variance` says which helps.
+    critic_learning_rate: float | None = None
     est_coef: float = 1.0  # alpha
     # L_est = lambda_m |m_hat - m|^2 + lambda_v |v_hat - v|^2, squared norms (the paper's), i.e.
     # summed over the 275 map cells and the 3 velocity components, averaged over steps.
@@ -175,11 +181,10 @@ class PPOConfig:
             value = getattr(self, name)
             if not value >= 0.0:
                 raise ValueError(f"ppo.{name} must be >= 0, got {value!r}")
-        if self.estimator_learning_rate is not None and not self.estimator_learning_rate > 0.0:
-            raise ValueError(
-                "ppo.estimator_learning_rate must be > 0 or None, got "
-                f"{self.estimator_learning_rate!r}"
-            )
+        for name in ("estimator_learning_rate", "critic_learning_rate"):
+            value = getattr(self, name)
+            if value is not None and not value > 0.0:
+                raise ValueError(f"ppo.{name} must be > 0 or None, got {value!r}")
         if not self.max_grad_norm > 0.0:
             raise ValueError(f"ppo.max_grad_norm must be > 0, got {self.max_grad_norm!r}")
         if not self.obs_clip > 0.0:
@@ -849,6 +854,22 @@ def frozen_actor_kls(
     )
 
 
+def explained_variance(
+    returns: jax.Array, values: jax.Array, axis_name: str | None = None
+) -> jax.Array:
+    """1 - Var(R - V) / Var(R) over all elements (and devices): 1 for a critic that predicts its
+    targets, 0 for one no better than their mean, below 0 for worse; 0 where Var(R) = 0."""
+
+    def var(x: jax.Array) -> jax.Array:
+        mean = _reduce(jnp.mean(x), axis_name)
+        return _reduce(jnp.mean(jnp.square(x - mean)), axis_name)
+
+    var_r = var(returns)
+    return jnp.where(
+        var_r > 0.0, 1.0 - var(returns - values) / jnp.where(var_r > 0, var_r, 1.0), 0.0
+    )
+
+
 PARTS = ("estimator", "actor_critic")  # the parameter subtrees, each clipped and stepped apart
 
 
@@ -864,12 +885,25 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 
 
 def apply_updates(params: Any, updates: Any, lr: jax.Array, cfg: PPOConfig) -> Any:
-    """params - rate * update per part: the estimator at its own rate (if set), the rest at `lr`."""
-    est_lr = lr if cfg.estimator_learning_rate is None else cfg.estimator_learning_rate
-    rates = {"estimator": est_lr, "actor_critic": lr}
+    """params - rate * update per part: the estimator and the critic at their own rates (if set),
+    the rest (the actor always) at the adaptive `lr`."""
+
+    def step(p: Any, u: Any, rate: Any) -> Any:
+        return jax.tree.map(lambda a, b: a - rate * b, p, u)
+
+    def rate(fixed: float | None) -> Any:
+        return lr if fixed is None else fixed
+
+    ac, ac_up = params["actor_critic"], updates["actor_critic"]
     return {
-        name: jax.tree.map(lambda p, u, r=rates[name]: p - r * u, params[name], updates[name])
-        for name in params
+        **params,
+        "estimator": step(
+            params["estimator"], updates["estimator"], rate(cfg.estimator_learning_rate)
+        ),
+        "actor_critic": {
+            **step(ac, ac_up, lr),
+            "critic": step(ac["critic"], ac_up["critic"], rate(cfg.critic_learning_rate)),
+        },
     }
 
 
@@ -1032,6 +1066,9 @@ def optimise_window(
     raw_mean = _reduce(jnp.mean(raw), axis_name)
     metrics["ppo/advantage_std_raw"] = jnp.sqrt(
         _reduce(jnp.mean(jnp.square(raw - raw_mean)), axis_name)
+    )
+    metrics["ppo/value_explained_variance"] = explained_variance(
+        time_major.ret, window.value, axis_name
     )
     metrics["params/finite"] = _all_finite(params).astype(jnp.float32)
     new_state = state._replace(

@@ -209,6 +209,55 @@ def test_adaptive_learning_rate_follows_rsl_rl_rule():
     np.testing.assert_allclose(ppo.adapt_learning_rate(lr, jnp.asarray(0.5), fixed), 1e-3)
 
 
+def test_each_part_steps_at_its_own_rate():
+    """apply_updates: the estimator and the critic at their fixed rates where set, else (and the
+    actor always) at the adaptive one; a rate that is not positive is refused by name."""
+    params = {
+        "estimator": {"w": jnp.ones(3)},
+        "actor_critic": {"actor": {"w": jnp.ones(2), "log_std": jnp.zeros(2)}, "critic": {"w": jnp.ones(4)}},
+    }  # fmt: skip
+    updates = jax.tree.map(lambda x: jnp.full_like(x, 2.0), params)
+    lr = jnp.asarray(1e-3)
+
+    def moved(cfg):  # leaf path -> (old - new) / update: the rate the leaf stepped at
+        new = ppo.apply_updates(params, updates, lr, cfg)
+        steps = jax.tree.map(lambda a, b: (a - b) / 2.0, params, new)
+        leaves = jax.tree_util.tree_leaves_with_path(steps)
+        assert all(np.ptp(np.asarray(v)) == 0 for _, v in leaves)  # one rate per leaf
+        return {jax.tree_util.keystr(k): float(v[0]) for k, v in leaves}
+
+    both = moved(ppo.PPOConfig(estimator_learning_rate=0.3, critic_learning_rate=0.02))
+    adaptive = moved(ppo.PPOConfig(estimator_learning_rate=None, critic_learning_rate=None))
+    for path, rate in both.items():
+        critic = path.startswith("['actor_critic']['critic']")
+        expected = 0.3 if path.startswith("['estimator']") else 0.02 if critic else 1e-3
+        assert rate == pytest.approx(expected, rel=1e-4), path
+        assert adaptive[path] == pytest.approx(1e-3, rel=1e-4), path
+    assert len(both) == 4
+    with pytest.raises(ValueError, match="ppo.critic_learning_rate must be > 0"):
+        ppo.PPOConfig(critic_learning_rate=0.0)
+
+
+def test_explained_variance_against_numpy_and_over_devices():
+    """1 - Var(R - V)/Var(R) pooled over every element, also when the envs are split over
+    devices (a named vmap axis stands in for the mesh's); 1 for V = R, 0 for V = mean(R)."""
+    rng = np.random.default_rng(3)
+    ret = rng.normal(2.0, 1.5, size=(16, 8))
+    val = ret + rng.normal(0.0, 0.7, size=ret.shape)
+    expected = 1.0 - np.var(ret - val) / np.var(ret)
+    ours = ppo.explained_variance(jnp.asarray(ret), jnp.asarray(val))
+    assert float(ours) == pytest.approx(expected, rel=1e-5)
+    shards = lambda x: jnp.asarray(x).reshape(16, 2, 4).transpose(1, 0, 2)  # 2 devices x [T, 4]
+    split = jax.vmap(lambda r, v: ppo.explained_variance(r, v, "d"), axis_name="d")(
+        shards(ret), shards(val)
+    )
+    np.testing.assert_allclose(split, expected, rtol=1e-5)
+    assert float(ppo.explained_variance(jnp.asarray(ret), jnp.asarray(ret))) == 1.0
+    flat = jnp.full_like(jnp.asarray(ret), ret.mean())
+    assert float(ppo.explained_variance(jnp.asarray(ret), flat)) == pytest.approx(0.0, abs=1e-6)
+    assert float(ppo.explained_variance(jnp.ones(5), jnp.zeros(5))) == 0.0  # Var(R) = 0
+
+
 def test_normaliser_chunked_updates_equal_numpy_moments():
     rng = np.random.default_rng(5)
     data = rng.normal(size=(3, 40, 4)) * np.array([1.0, 10.0, 0.1, 3.0]) + 100.0
@@ -549,6 +598,14 @@ def test_logging_the_gradient_split_leaves_the_update_unchanged(two_windows):
         ravel_pytree(on.opt_state)[0], ravel_pytree(off.opt_state)[0], rtol=1e-6, atol=1e-12
     )
     assert "ppo/est_grad_cosine" in m_on and "ppo/est_grad_cosine" not in m_off
+    # The critic's explained variance, of the window's returns by its rollout values (NumPy).
+    _, ret = ppo.gae(
+        w2.reward, w2.value, w2.done, w2.truncation, w2.final_value, last_value, cfg.gamma,
+        cfg.gae_lambda,
+    )  # fmt: skip
+    ret, value = np.asarray(ret, np.float64), np.asarray(w2.value, np.float64)
+    expected = 1.0 - np.var(ret - value) / np.var(ret)
+    assert float(m_off["ppo/value_explained_variance"]) == pytest.approx(expected, abs=1e-4)
 
 
 def test_bounds_loss_in_the_update_and_the_saturation_metrics(two_windows):

@@ -215,3 +215,37 @@ def test_env_resets_draw_capped_backward_commands(tiny_env_batch):
     cmd = tiny_env_batch.env.cfg.command
     speeds = np.asarray(state.info["speeds"])
     assert np.all(speeds[:, 1] * cmd.t_backward <= speeds[:, 0] * cmd.t_forward * (1 + 1e-6))
+
+
+def test_a_stumble_is_a_foot_contact_steeper_than_the_threshold():
+    """lite3.foot_contacts on crafted contacts: a touching foot stumbles only when its normal's
+    |n_z| is under `rewards.stumble_normal_z`; near contacts and other geoms never count."""
+    feet = jnp.array([10, 11, 12, 13])
+    geom = jnp.array([[0, 10], [11, 0], [0, 12], [5, 6], [13, 0]])
+    dist = jnp.array([0.0, -0.002, 0.01, 0.0, 0.0])  # m: the third is 1 cm away
+    normal_z = jnp.array([1.0, 0.3, 0.0, 0.0, -0.1])  # flat, 73 deg, -, -, 84 deg (sign ignored)
+    touching, at_half = lite3.foot_contacts(geom, dist, normal_z, feet, 0.5)
+    _, at_legged_gym = lite3.foot_contacts(geom, dist, normal_z, feet, 0.2)
+    np.testing.assert_array_equal(touching, [True, True, False, True])
+    np.testing.assert_array_equal(at_half, [False, True, False, True])
+    np.testing.assert_array_equal(at_legged_gym, [False, False, False, True])
+    with pytest.raises(ValueError, match="rewards.stumble_normal_z"):
+        rewards.RewardConfig(stumble_normal_z=1.5)
+
+
+def test_feet_standing_on_flat_ground_touch_without_stumbling(tiny_env_batch):
+    """The env's own contacts (MJX): once the robot has landed at the default pose on a start
+    pad (it starts just above it: 10 steps), the feet touch with normals near vertical, so a
+    threshold up to 0.9 makes no stumble of them and one above 1 makes every touch one."""
+    env, fns = tiny_env_batch.env, tiny_env_batch
+    state = fns.reset(jax.random.PRNGKey(0))
+    for _ in range(10):
+        state = fns.step(state, jnp.zeros((fns.batch, 12)))
+    con = state.pipeline_state._impl.contact
+    for b in range(fns.batch):
+        args = (con.geom[b], con.dist[b], con.frame[b, :, 0, 2], env._foot_geoms)
+        touching, stumble = lite3.foot_contacts(*args, 0.9)
+        assert int(touching.sum()) >= 3, b
+        assert not bool(stumble.any()), b
+        _, all_steep = lite3.foot_contacts(*args, 1.01)  # every contact counts as steep
+        np.testing.assert_array_equal(all_steep, touching)
