@@ -755,6 +755,16 @@ class Lite3Env(Env):
         )
         done = terminated | truncated
 
+        # The phase is read after the step: the switching step's x is where walking back starts,
+        # and from the next step on the robot is commanded back (protocols.backward_travel).
+        phase = (step >= info["schedule"][0]).astype(jnp.int32)
+        x = base[0]
+        switching = (phase == 1) & (info["phase"] == 0)
+        x_switch = jnp.where(switching, x, info["x_switch"])
+        back_steps = jnp.maximum(step - info["schedule"][0], 0).astype(jnp.float32)
+        lag = info["speeds"][1] * back_steps * self.dt - (x_switch - x)
+        lag = jnp.where(phase == 1, lag, 0.0).astype(jnp.float32)
+
         feet = data.site_xpos[self._foot_sites]
         base_height = base[2] - jnp.mean(feet[:, 2]) + C.FOOT_RADIUS
         reward_in = rewards.RewardInputs(
@@ -777,6 +787,8 @@ class Lite3Env(Env):
             q_high=self._q_high,
             terminated=terminated,
             dt=self.dt,
+            backward_lag=lag,
+            backward_phase=phase == 1,
         )
         reward, terms = rewards.compute_reward(reward_in, cfg.rewards)
         # A physics blow-up ends the episode (CAUSE_NONFINITE); its NaN terms must not reach GAE,
@@ -787,10 +799,6 @@ class Lite3Env(Env):
         reward = jnp.where(finite, reward, terms["termination"])
 
         # Episode bookkeeping for the curriculum and the evaluation protocols.
-        phase = (step >= info["schedule"][0]).astype(jnp.int32)
-        x = base[0]
-        switching = (phase == 1) & (info["phase"] == 0)
-        x_switch = jnp.where(switching, x, info["x_switch"])
         fwd = jnp.where(
             phase == 0,
             jnp.maximum(info["forward_progress"], x - info["start"][0]),
@@ -837,6 +845,7 @@ class Lite3Env(Env):
             backward_progress=bwd,
             backward_collisions=bwd_coll.astype(jnp.float32),
             thigh_contact_steps=thigh_steps.astype(jnp.float32),
+            backward_lag=lag,
             termination_cause=cause.astype(jnp.float32),
             body_collisions=body_collisions,
         )
@@ -988,6 +997,7 @@ class Lite3Env(Env):
             "backward_progress",
             "backward_collisions",
             "thigh_contact_steps",
+            "backward_lag",
             "termination_cause",
             "body_collisions",
             "reward_clipped",

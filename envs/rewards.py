@@ -18,6 +18,7 @@ _SHAPE_FIELDS = (
     "soft_dof_pos_limit",
     "air_time_target",
     "stumble_normal_z",
+    "backward_position_sigma",
     "only_positive_rewards",
     "unclipped_terms",
 )
@@ -47,6 +48,13 @@ class RewardConfig:
     collision: float = -1.0
     feet_stumble: float = -1.0
     feet_air_time: float = 1.0
+    # Off by default (the paper's reward has none). Walking back, exp(-lag^2 / sigma) with lag =
+    # the commanded backward distance so far minus the distance walked back since the switch
+    # (m): velocity tracking cannot make up the distance lost in the reversal, so a policy that
+    # tracks well ends at 0.86-0.91 of the commanded distance (session 32's review, item 2),
+    # while success needs 0.9 of it, measured at the final position; half of step 104's
+    # survivors missed that bar (median 0.897). Its scale is per second, as tracking's.
+    backward_position: float = 0.0
     # legged_gym's -0.01: at -0.1 the initial exploration noise (std 1 per joint, so
     # E|a_t - a_{t-1}|^2 = 24) alone cost -0.048 per step, more than tracking earns (0.04).
     action_rate: float = -0.01
@@ -65,6 +73,10 @@ class RewardConfig:
     # which is the placement climbing needs; legged_gym's test (horizontal force > 5x the
     # vertical) is |n_z| < 0.2 (within about 11 deg of horizontal). docs/reviews/session32_env.md
     stumble_normal_z: float = 0.5
+    # m^2: a lag of 0.5 m earns exp(-1) of the term. Reversing from v_f to v_b at a m/s^2 costs
+    # (v_f + v_b)^2 / (2 a), about 0.4 m at 0.6 -> 0.5 m/s and 1.5 m/s^2, so narrower widths give
+    # almost no gradient just after the switch, where the distance is lost.
+    backward_position_sigma: float = 0.25
     only_positive_rewards: bool = True  # legged_gym's clip of the alive total at 0
     # Terms added after that clip (`termination` always is). The clip fires on the steps whose
     # penalties outweigh what tracking earns, which on obstacles are the steps with legs on
@@ -74,6 +86,10 @@ class RewardConfig:
 
     def __post_init__(self) -> None:
         terms = [f.name for f in dataclasses.fields(self) if f.name not in _SHAPE_FIELDS]
+        if not self.backward_position_sigma > 0.0:
+            raise ValueError(
+                f"rewards.backward_position_sigma must be > 0, got {self.backward_position_sigma!r}"
+            )
         if not 0.0 <= self.stumble_normal_z <= 1.0:
             raise ValueError(
                 f"rewards.stumble_normal_z must be in [0, 1], got {self.stumble_normal_z!r}"
@@ -122,6 +138,10 @@ class RewardInputs(NamedTuple):
     q_high: jax.Array  # [12] rad
     terminated: jax.Array  # [] bool (not set on time-outs)
     dt: float  # s, control step
+    # Walking back: the commanded backward distance so far minus the distance walked back since
+    # the switch (m, > 0 behind the commanded position); 0 and False going forward.
+    backward_lag: jax.Array | float = 0.0
+    backward_phase: jax.Array | bool = False
 
 
 def _tracking_lin_vel(x: RewardInputs, cfg: RewardConfig) -> jax.Array:
@@ -158,6 +178,11 @@ def term_values(x: RewardInputs, cfg: RewardConfig) -> dict[str, jax.Array]:
         "collision": x.body_collisions,
         "feet_stumble": jnp.any(x.foot_stumble),
         "feet_air_time": _feet_air_time(x, cfg),
+        "backward_position": jnp.where(
+            x.backward_phase,
+            jnp.exp(-jnp.square(x.backward_lag) / cfg.backward_position_sigma),
+            0.0,
+        ),
         "action_rate": jnp.sum(jnp.square(x.action - x.last_action)),
         "torques": jnp.sum(jnp.square(x.torques)),
         "dof_acc": jnp.sum(jnp.square((x.dq - x.last_dq) / x.dt)),

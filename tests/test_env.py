@@ -20,6 +20,7 @@ from envs import constants as C
 from envs import lite3, randomize, rewards
 from envs.depth import camera_pose, render_depth
 from envs.wrappers import VmapWrapper
+from lf2wb_jax import protocols
 
 pytestmark = pytest.mark.slow
 
@@ -339,13 +340,23 @@ def _trot(i: int, state, env) -> jax.Array:
 def test_command_switches_and_open_loop_trot_follows_it(tiny_env_batch, fresh):
     env = tiny_env_batch.env
     n_fwd = env.cfg.forward_steps
-    s, pos, cmds = fresh, [], []
+    s, pos, cmds, lags = fresh, [], [], []
     for i in range(env.cfg.episode_steps - 1):  # the whole episode but its time-out step
         s = tiny_env_batch.step(s, _trot(i, s, env))
         pos.append(np.asarray(s.pipeline_state.qpos[:, 0]))
         cmds.append(np.asarray(s.info["command"][:, 0]))
+        lags.append(np.asarray(s.metrics["backward_lag"]))
         assert not np.asarray(s.done).any()
-    cmds, pos = np.array(cmds), np.array(pos)
+    cmds, pos, lags = np.array(cmds), np.array(pos), np.array(lags)
+    # The backward lag (rewards.backward_position) is the protocols' commanded backward distance
+    # minus their backward travel, at every step so far (the command a step ran under is the one
+    # set after the step before it), and 0 going forward.
+    ran_under = np.concatenate([np.asarray(fresh.info["command"][None, :, 0]), cmds[:-1]])
+    for j in range(n_fwd - 1, len(pos), 7):
+        commanded = protocols.commanded_backward_distance(ran_under[: j + 1].T, n_fwd)
+        walked = protocols.backward_travel(pos[: j + 1].T, n_fwd)
+        np.testing.assert_allclose(lags[j], commanded - walked, atol=1e-5, err_msg=str(j))
+    np.testing.assert_array_equal(lags[: n_fwd - 1], 0.0)
     speeds = np.asarray(fresh.info["speeds"])
     # Steps 1..n_fwd-1 are forward, n_fwd on backward (the phase is read after the step).
     np.testing.assert_allclose(

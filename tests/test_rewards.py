@@ -249,3 +249,23 @@ def test_feet_standing_on_flat_ground_touch_without_stumbling(tiny_env_batch):
         assert not bool(stumble.any()), b
         _, all_steep = lite3.foot_contacts(*args, 1.01)  # every contact counts as steep
         np.testing.assert_array_equal(all_steep, touching)
+
+
+def test_backward_position_pays_for_being_where_the_command_has_taken_the_robot():
+    """`backward_position`: exp(-lag^2 / sigma) walking back, nothing going forward, scaled per
+    second like tracking; off (scale 0) by default, so the paper's reward is unchanged."""
+    cfg = rewards.RewardConfig(backward_position=2.0, backward_position_sigma=0.05)
+    for lag, phase in ((0.0, True), (0.3, True), (-0.3, True), (0.0, False)):
+        x = _inputs(backward_lag=jnp.float32(lag), backward_phase=jnp.asarray(phase))
+        term = rewards.term_values(x, cfg)["backward_position"]
+        expected = np.exp(-(lag**2) / 0.05) if phase else 0.0
+        assert float(term) == pytest.approx(expected, rel=1e-6), (lag, phase)
+        scaled = rewards.compute_reward(x, cfg)[1]["backward_position"]
+        assert float(scaled) == pytest.approx(2.0 * expected * DT, rel=1e-6)
+    on_track = _inputs(backward_lag=jnp.float32(0.0), backward_phase=jnp.asarray(True))
+    assert (
+        float(rewards.compute_reward(on_track, rewards.RewardConfig())[1]["backward_position"])
+        == 0.0
+    )
+    with pytest.raises(ValueError, match="rewards.backward_position_sigma"):
+        rewards.RewardConfig(backward_position_sigma=0.0)
