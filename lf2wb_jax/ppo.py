@@ -647,6 +647,15 @@ def _curriculum_metrics(
     # stop training as a divergence).
     for t, name in enumerate(names[: cfg.num_envs]):
         out[f"curriculum/level/{name}"] = sums[t] / jnp.maximum(counts[t], 1.0)
+    # Flat lanes are flat at every level and climb to the top on anything (then re-draw): about
+    # 6 of 9 from step 38 on, which lifted level_mean by half a level. The obstacles' mean is
+    # the curve that says whether the curriculum moves (session 32's review, item 5).
+    obstacles = [t for t, name in enumerate(names[: cfg.num_envs]) if name != "flat"]
+    if obstacles and len(obstacles) < len(names[: cfg.num_envs]):
+        held = jnp.sum(counts[jnp.asarray(obstacles)])
+        out["curriculum/level_mean_obstacles"] = jnp.sum(
+            sums[jnp.asarray(obstacles)]
+        ) / jnp.maximum(held, 1.0)
     return out
 
 

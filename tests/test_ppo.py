@@ -756,10 +756,20 @@ def test_curriculum_metrics_add_up_over_devices():
         np.testing.assert_allclose(one[f"curriculum/level/{name}"], want, rtol=1e-6)
         np.testing.assert_allclose(two[f"curriculum/level/{name}"], [want, want], rtol=1e-6)
     np.testing.assert_allclose(two["curriculum/level_mean"], [level.mean()] * 2, rtol=1e-6)
+    obstacles = level[kind != 0].mean()  # every type but flat (type 0)
+    np.testing.assert_allclose(one["curriculum/level_mean_obstacles"], obstacles, rtol=1e-6)
+    np.testing.assert_allclose(two["curriculum/level_mean_obstacles"], [obstacles] * 2, rtol=1e-6)
     few = metrics(jnp.asarray(level[:4]), jnp.asarray(kind[:4]), 4)
     assert sorted(few) == sorted(
-        ["curriculum/level_mean", *(f"curriculum/level/{n}" for n in names[:4])]
+        [
+            "curriculum/level_mean",
+            "curriculum/level_mean_obstacles",
+            *(f"curriculum/level/{n}" for n in names[:4]),
+        ]
     )
+    np.testing.assert_allclose(few["curriculum/level_mean_obstacles"], level[1:4].mean())
+    lone = metrics(jnp.asarray(level[:1]), jnp.asarray(kind[:1]), 1)  # flat only: no such mean
+    assert "curriculum/level_mean_obstacles" not in lone
 
 
 def test_map_region_mse_splits_rows_and_the_backward_phase():
