@@ -53,7 +53,9 @@ class RewardConfig:
     # (m): velocity tracking cannot make up the distance lost in the reversal, so a policy that
     # tracks well ends at 0.86-0.91 of the commanded distance (session 32's review, item 2),
     # while success needs 0.9 of it, measured at the final position; half of step 104's
-    # survivors missed that bar (median 0.897). Its scale is per second, as tracking's.
+    # survivors missed that bar (median 0.897). Its scale is per second, as tracking's. At 1.0
+    # with thigh collision (session 34, stage 7) step 64 walked back 0.91 of the distance on
+    # average and succeeded at P1 in 62.5% of 64 CPU trials where step 104 had 29.7%.
     backward_position: float = 0.0
     # legged_gym's -0.01: at -0.1 the initial exploration noise (std 1 per joint, so
     # E|a_t - a_{t-1}|^2 = 24) alone cost -0.048 per step, more than tracking earns (0.04).

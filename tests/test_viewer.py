@@ -155,7 +155,10 @@ def test_scene_has_a_handle_per_body_and_geom_and_shows_every_frame(rec, server)
     scene.frame_slider.value = 7  # what a browser's slider does: the callback applies the frame
     assert scene.frame == 7
     scene.playing = True  # playback advances by speed * elapsed / dt frames
-    scene.speed.value = 1.0  # 50 frames/s, under 2 per tick: only a 0.24 s stall moves a loop of 12
+    # 12.5 frames/s, under 1 per tick at 30 ticks/s: only a tick stalled by 0.96 s moves a whole
+    # loop of 12 and shows the same frame again (at 1x speed a 0.24 s stall did, once, on a
+    # loaded 2-core machine in session 34: shown [9, 9])
+    scene.speed.value = 0.25
     import threading
 
     # Record every frame playback shows: the frame at the end alone cannot tell "did not play"
@@ -166,7 +169,7 @@ def test_scene_has_a_handle_per_body_and_geom_and_shows_every_frame(rec, server)
     stop = threading.Event()
     runner = threading.Thread(target=scene.run, args=(stop,), daemon=True)
     runner.start()
-    time.sleep(0.3)
+    time.sleep(0.5)
     stop.set()
     runner.join(5)
     assert shown, "playback showed no frame"
