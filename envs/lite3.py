@@ -761,7 +761,7 @@ class Lite3Env(Env):
         x = base[0]
         switching = (phase == 1) & (info["phase"] == 0)
         x_switch = jnp.where(switching, x, info["x_switch"])
-        back_steps = jnp.maximum(step - info["schedule"][0], 0).astype(jnp.float32)
+        back_steps = (step - info["schedule"][0]).astype(jnp.float32)  # >= 0 in phase 1
         lag = info["speeds"][1] * back_steps * self.dt - (x_switch - x)
         lag = jnp.where(phase == 1, lag, 0.0).astype(jnp.float32)
 

@@ -455,6 +455,12 @@ def _reduce(x: jax.Array, axis_name: str | None, op: str = "mean") -> jax.Array:
     return jax.lax.pmean(x, axis_name) if op == "mean" else jax.lax.psum(x, axis_name)
 
 
+def _pooled_moments(x: jax.Array, axis_name: str | None) -> tuple[jax.Array, jax.Array]:
+    """Mean and variance [] of every element of `x` over all devices (equal shards)."""
+    mean = _reduce(jnp.mean(x), axis_name)
+    return mean, _reduce(jnp.mean(jnp.square(x - mean)), axis_name)
+
+
 def _all_finite(tree: Any) -> jax.Array:
     leaves = [
         jnp.all(jnp.isfinite(x))
@@ -650,12 +656,12 @@ def _curriculum_metrics(
     # Flat lanes are flat at every level and climb to the top on anything (then re-draw): about
     # 6 of 9 from step 38 on, which lifted level_mean by half a level. The obstacles' mean is
     # the curve that says whether the curriculum moves (session 32's review, item 5).
-    obstacles = [t for t, name in enumerate(names[: cfg.num_envs]) if name != "flat"]
-    if obstacles and len(obstacles) < len(names[: cfg.num_envs]):
-        held = jnp.sum(counts[jnp.asarray(obstacles)])
-        out["curriculum/level_mean_obstacles"] = jnp.sum(
-            sums[jnp.asarray(obstacles)]
-        ) / jnp.maximum(held, 1.0)
+    held = names[: cfg.num_envs]
+    if "flat" in held and len(held) > 1:
+        obstacle = jnp.asarray([name != "flat" for name in names], jnp.float32)
+        out["curriculum/level_mean_obstacles"] = jnp.sum(sums * obstacle) / jnp.maximum(
+            jnp.sum(counts * obstacle), 1.0
+        )
     return out
 
 
@@ -869,14 +875,9 @@ def explained_variance(
     """1 - Var(R - V) / Var(R) over all elements (and devices): 1 for a critic that predicts its
     targets, 0 for one no better than their mean, below 0 for worse; 0 where Var(R) = 0."""
 
-    def var(x: jax.Array) -> jax.Array:
-        mean = _reduce(jnp.mean(x), axis_name)
-        return _reduce(jnp.mean(jnp.square(x - mean)), axis_name)
-
-    var_r = var(returns)
-    return jnp.where(
-        var_r > 0.0, 1.0 - var(returns - values) / jnp.where(var_r > 0, var_r, 1.0), 0.0
-    )
+    var_r = _pooled_moments(returns, axis_name)[1]
+    var_err = _pooled_moments(returns - values, axis_name)[1]
+    return jnp.where(var_r > 0.0, 1.0 - var_err / jnp.where(var_r > 0, var_r, 1.0), 0.0)
 
 
 PARTS = ("estimator", "actor_critic")  # the parameter subtrees, each clipped and stepped apart
@@ -897,22 +898,15 @@ def apply_updates(params: Any, updates: Any, lr: jax.Array, cfg: PPOConfig) -> A
     """params - rate * update per part: the estimator and the critic at their own rates (if set),
     the rest (the actor always) at the adaptive `lr`."""
 
-    def step(p: Any, u: Any, rate: Any) -> Any:
+    def step(p: Any, u: Any, fixed: float | None) -> Any:
+        rate = lr if fixed is None else fixed
         return jax.tree.map(lambda a, b: a - rate * b, p, u)
 
-    def rate(fixed: float | None) -> Any:
-        return lr if fixed is None else fixed
-
+    fixed = {"critic": cfg.critic_learning_rate}  # within actor_critic; the rest at `lr`
     ac, ac_up = params["actor_critic"], updates["actor_critic"]
     return {
-        **params,
-        "estimator": step(
-            params["estimator"], updates["estimator"], rate(cfg.estimator_learning_rate)
-        ),
-        "actor_critic": {
-            **step(ac, ac_up, lr),
-            "critic": step(ac["critic"], ac_up["critic"], rate(cfg.critic_learning_rate)),
-        },
+        "estimator": step(params["estimator"], updates["estimator"], cfg.estimator_learning_rate),
+        "actor_critic": {k: step(v, ac_up[k], fixed.get(k)) for k, v in ac.items()},
     }
 
 
@@ -964,8 +958,7 @@ def window_batch(
         cfg.gae_lambda,
     )
     if cfg.normalize_advantages:
-        mean = _reduce(jnp.mean(advantages), axis_name)
-        var = _reduce(jnp.mean(jnp.square(advantages - mean)), axis_name)
+        mean, var = _pooled_moments(advantages, axis_name)
         advantages = (advantages - mean) / (jnp.sqrt(var) + 1e-8)
     return Batch(
         obs=window.obs,
@@ -1071,10 +1064,8 @@ def optimise_window(
     if cfg.normalize_observations:
         normaliser = nz.update_normaliser(normaliser, normaliser_inputs(window.obs), 2, axis_name)
     metrics["ppo/learning_rate"] = lr
-    raw = time_major.ret - window.value
-    raw_mean = _reduce(jnp.mean(raw), axis_name)
     metrics["ppo/advantage_std_raw"] = jnp.sqrt(
-        _reduce(jnp.mean(jnp.square(raw - raw_mean)), axis_name)
+        _pooled_moments(time_major.ret - window.value, axis_name)[1]
     )
     metrics["ppo/value_explained_variance"] = explained_variance(
         time_major.ret, window.value, axis_name
