@@ -25,8 +25,11 @@ per phase and how much slower than commanded the robot walks (the speed shortfal
 
 Per run, in RUN_DIR/eval/ (one run: --out-dir if given): evaluation.md, evaluation.csv,
 evaluation_trials.csv (one row per trial: outcome, end step, positions), evaluation_traces.npz
-and evaluation_rmse.png (and evaluation_tracking.csv with --tracking; an older one is removed
-without it). With several runs, also comparison.md/.csv/_trials.csv/_traces.npz/_rmse.png in
+(the mean map RMSE and, under lag/, the mean backward lag against time since the switch),
+evaluation_rmse.png and evaluation_lag.png (commanded minus walked backward distance: where
+the walk back loses the distance the success rule asks for), and evaluation_tracking.csv with
+--tracking (an older one is removed without it). With several runs, also
+comparison.md/.csv/_trials.csv/_traces.npz/_rmse.png/_lag.png in
 --out-dir (default: beside the first run). The command says where it writes before it starts,
 shows a progress bar over the rollout batches, announces each compile, and lists the files it
 wrote at the end.
@@ -59,6 +62,9 @@ from lf2wb_jax.jax_setup import enable_compilation_cache
 
 EVAL_TERRAIN_TYPES = ("mixed", "offset_gaps")  # the paper's random mixtures of steps and gaps
 EVAL_SEED = 20_240_917  # lanes and trials do not depend on the run being evaluated
+# Seconds after the switch at which the report gives the backward lag (and at the phase's end):
+# the turn-around is over by the first, the second shows whether the lag keeps growing.
+LAG_AT_S: tuple[float, ...] = (1.0, 3.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,6 +299,9 @@ class Cell:
     # int [N]: the lane each trial ran on (trials of a lane share its terrain), or None where
     # the trials are independent; the success interval then allows for the lanes' clustering
     lane: np.ndarray | None = None
+    # float [N, T_b] m: commanded minus walked backward distance after each backward step
+    # (`protocols.backward_lag`), NaN from a trial's fall on; None where not recorded
+    lag: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -328,6 +337,21 @@ class Cell:
     def past_start_rate(self) -> float:
         """Percent of all trials that backed onto the unseen ground behind their start."""
         return 100.0 * float(self.past_start.mean())
+
+    def lag_medians(
+        self, seconds: Sequence[float] = LAG_AT_S, dt: float = P.CONTROL_DT
+    ) -> list[float]:
+        """Median backward lag (m) over the trials still walking `seconds` after the switch,
+        then at the phase's last step (the survivors'); NaN past the phase or with none left."""
+        if self.lag is None:
+            return [float("nan")] * (len(seconds) + 1)
+        steps = [round(t / dt) - 1 for t in seconds] + [self.lag.shape[1] - 1]
+        out = []
+        for k in steps:
+            col = self.lag[:, k] if 0 <= k < self.lag.shape[1] else np.array([np.nan])
+            ok = col[np.isfinite(col)]
+            out.append(float(np.median(ok)) if ok.size else float("nan"))
+        return out
 
     def mean_backward_fraction(self) -> float:
         """Mean backward travel / commanded distance over the trials that reached the switch."""
@@ -396,6 +420,7 @@ def cell_from_records(
         last,
         commanded,
         lane=None if lanes is None else np.asarray(lanes, np.int64),
+        lag=np.where(rec["alive"][:, n_f:], P.backward_lag(x, rec["cmd_vx"], n_f, dt), np.nan),
     )
 
 
@@ -830,6 +855,10 @@ def _fmt_where(cell: Cell) -> str:
     )
 
 
+def _fmt_lag(cell: Cell) -> str:
+    return " / ".join("n/a" if math.isnan(v) else f"{v:.2f}" for v in cell.lag_medians())
+
+
 def _fmt_mean_sd(stats: tuple[float, float, int]) -> str:
     mean, sd, _ = stats
     return "n/a" if math.isnan(mean) else f"{mean:.3f} ± {sd:.3f}"
@@ -884,7 +913,12 @@ def write_tables(
         "trials_csv": out_dir / f"{stem}_trials.csv",
         "traces": out_dir / f"{stem}_traces.npz",
         "figure": out_dir / f"{stem}_rmse.png",
+        "lag_figure": out_dir / f"{stem}_lag.png",
     }
+    lags = {(label, c.protocol.name, c.delta): c.lag for label, cells in rows for c in cells}
+    has_lag = all(v is not None for v in lags.values())
+    if not has_lag:
+        paths.pop("lag_figure")
     labels = ", ".join(p.label for p in protocols)
     title = rows[0][0] if len(rows) == 1 else f"{len(rows)} runs side by side"
     md = [
@@ -913,6 +947,13 @@ def write_tables(
         "switch, successes included, and the % of all trials that backed onto the unseen ground "
         "behind their start (travel that success does not count):\n",
         paper_table(rows, _fmt_where),
+        "\nWhere the walk back loses its distance: the commanded minus the walked backward "
+        "distance (m; `protocols.backward_lag`), median over the trials still walking "
+        + " / ".join(f"{t:g} s" for t in LAG_AT_S)
+        + " after the switch, then at the phase's end (the survivors')"
+        + (f"; {paths['lag_figure'].name} plots the mean against time" if has_lag else "")
+        + ":\n",
+        paper_table(rows, _fmt_lag),
     ]
     zeroed = all(c.zeroed is not None for _, cells in rows for c in cells)
     if zeroed:
@@ -962,7 +1003,8 @@ def write_tables(
                     "paired_memory_only", "paired_zeroed_only", "paired_p",
                     "survived_memory_only", "survived_zeroed_only", "survived_p",
                     "design_effect", "zeroed_design_effect", "paired_p_lanes",
-                    "survived_p_lanes", "device"])  # fmt: skip
+                    "survived_p_lanes", *[f"lag_{t:g}s_m" for t in LAG_AT_S], "lag_end_m",
+                    "device"])  # fmt: skip
         for label, cells in rows:
             for c in cells:
                 rate, lo, hi = c.rate()
@@ -988,7 +1030,7 @@ def write_tables(
                             *causes, *[f"{v:.2f}" for v in c.fall_rates()],
                             f"{c.mean_backward_fraction():.4f}", f"{c.past_start_rate():.2f}",
                             *z, f"{c.design_effect():.3f}", z_deff, *lane_p,
-                            device])  # fmt: skip
+                            *[f"{v:.4f}" for v in c.lag_medians()], device])  # fmt: skip
     # An earlier evaluation's tracking table would otherwise sit beside tables it does not match.
     (out_dir / f"{stem}_tracking.csv").unlink(missing_ok=True)
     if tracking:
@@ -1016,6 +1058,14 @@ def write_tables(
         for label, cells in rows
         for c in cells
     }
+    traces.update(
+        {
+            f"lag/{label}/{c.protocol.name}/{c.delta:g}": P.mean_trace(c.lag)
+            for label, cells in rows
+            for c in cells
+            if c.lag is not None
+        }
+    )
     np.savez_compressed(paths["traces"], **traces)
     P.plot_backward_traces(
         paths["figure"],
@@ -1030,6 +1080,17 @@ def write_tables(
         dt=0.02,
         title="Estimator map RMSE along the backward path",
     )
+    if has_lag:
+        P.plot_backward_traces(
+            paths["lag_figure"],
+            lags,
+            protocols,
+            deltas,
+            [label for label, _ in rows],
+            dt=0.02,
+            title="Commanded minus walked backward distance (mean over the trials still walking)",
+            ylabel="backward lag (m)",
+        )
     return paths
 
 

@@ -320,6 +320,24 @@ def commanded_backward_distance(
     return np.sum(np.maximum(-cmd, 0.0), axis=-1) * dt
 
 
+def backward_lag(
+    x: np.ndarray, commanded_vx: np.ndarray, forward_steps: int, dt: float = CONTROL_DT
+) -> np.ndarray:
+    """Commanded minus walked backward distance after each backward step, metres [..., T_b].
+
+    Entry t is the commanded distance over backward steps 0..t (`commanded_backward_distance`'s
+    sum, cut at t) minus the travel from the switch to x after that step (`backward_travel`
+    ended there), so the last entry is the whole phase's shortfall: positive where the robot
+    is behind the command (the turn-around, a stall), negative where ahead. x [..., T] and
+    commanded_vx [..., T] or [T] as in `success`.
+    """
+    x = np.asarray(x, np.float64)
+    cmd = np.broadcast_to(np.asarray(commanded_vx, np.float64), x.shape)[..., forward_steps:]
+    commanded = np.cumsum(np.maximum(-cmd, 0.0), axis=-1) * dt
+    walked = x[..., forward_steps - 1 : forward_steps] - x[..., forward_steps:]
+    return commanded - walked
+
+
 # ----------------------------------------------------------------------------- intervals
 
 
@@ -668,10 +686,12 @@ def plot_backward_traces(
     labels: Sequence[str],
     dt: float = CONTROL_DT,
     title: str | None = None,
+    ylabel: str = "map RMSE (m)",
 ) -> None:
     """The paper's Fig. 3 as a grid (rows delta, columns protocol): mean map RMSE against time
     since the backward phase began, one curve per label. traces[(label, protocol, delta)] is
-    [N, T_b] per-trial RMSE (m), NaN after a fall, so a curve stops where every trial has fallen.
+    [N, T_b] per-trial RMSE (m), NaN after a fall, so a curve stops where every trial has fallen;
+    any other per-step quantity so recorded plots the same way under `ylabel`.
     """
     import matplotlib
 
@@ -699,7 +719,7 @@ def plot_backward_traces(
             if i == len(deltas) - 1:
                 ax.set_xlabel("time since backward start (s)")
             if j == 0:
-                ax.set_ylabel("map RMSE (m)")
+                ax.set_ylabel(ylabel)
     axes[0][0].legend(fontsize=7)
     if title:
         import textwrap

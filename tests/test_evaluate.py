@@ -190,6 +190,7 @@ def test_main_writes_the_promised_files_side_by_side(tiny_run_dir, tmp_path, mon
             "evaluation_trials.csv",
             "evaluation_traces.npz",
             "evaluation_rmse.png",
+            "evaluation_lag.png",
         ):
             assert (run / "eval" / name).stat().st_size > 0
     # Per trial: the positions re-score it; by the seen-ground rule they give its success again.
@@ -216,9 +217,24 @@ def test_main_writes_the_promised_files_side_by_side(tiny_run_dir, tmp_path, mon
     assert [r["fell_backward_pct"] for r in rows] == ["33.33", "0.00"] * 2
     assert [r["mean_backward_fraction"] for r in rows] == ["0.5667", "0.8333"] * 2
     md = paths["markdown"].read_text()
-    assert "P1 δ=0.2" in md and "33.3 [" in md and "66.7 [" in md and md.count("(second_run)") == 4
+    assert (
+        "P1 δ=0.2" in md and "33.3 [" in md and "66.7 [" in md and md.count("(second_run)") == 5
+    )  # a row in each of the 5 tables
     assert "| deltanet (second_run) | 0.0 / 33.3 / 0.57 / 0.0 | 0.0 / 0.0 / 0.83 / 0.0 |" in md
     assert [r["past_start_pct"] for r in rows] == ["0.00"] * 4  # every walk back ends at the start
+    # The lag at the end, re-scored from the trials CSV: the median over the survivors of the
+    # commanded minus the walked distance (1 s is past the 0.2-s phase: no entry there).
+    for r in rows:
+        mine = [
+            t for t in trials if t["run"] == r["run"] and float(t["delta"]) == float(r["delta"])
+        ]
+        ref = np.median([float(t["commanded_backward_m"]) - float(t["x_switch"]) + float(t["x_end"])
+                         for t in mine if t["cause"] == "none"])  # fmt: skip
+        assert float(r["lag_end_m"]) == pytest.approx(ref, abs=1e-4) and r["lag_1s_m"] == "nan"
+    assert (out / "comparison_lag.png").stat().st_size > 0
+    traces = np.load(out / "comparison_traces.npz")
+    assert {k.startswith("lag/") for k in traces.files} == {True, False}
+    assert "Where the walk back loses its distance" in md and "comparison_lag.png" in md
     assert (out / "comparison_rmse.png").stat().st_size > 0
 
 
@@ -523,6 +539,20 @@ def test_where_trials_fail_from_records():
     marks = [[0.01, 0.01, 0.05, 0.0], [0.01, 0.01, nan, 0.03], [0.01, 0.01, 0.05, 0.02]]
     np.testing.assert_allclose(cell.x_marks, marks, atol=1e-12)
     np.testing.assert_allclose(cell.commanded_backward, 0.05, rtol=1e-9)
+    # The lag: trials 0 and 2 track the command (0); trial 2's stops at its fall (its terminating
+    # step is its last), trial 1 never walked back.
+    np.testing.assert_allclose(cell.lag[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(cell.lag[2, :3], 0.0, atol=1e-12)
+    assert np.isnan(cell.lag[2, 3:]).all() and np.isnan(cell.lag[1]).all()
+    # Trial 0 standing for the first 2 backward steps: 0.01 m behind each, then tracking.
+    late = dict(rec, x=rec["x"].copy())
+    late["x"][0, 5:] = np.concatenate([[0.05, 0.05], 0.05 - 0.01 * np.arange(1, 4)])
+    cell_late = E.cell_from_records(protocol, 0.2, sched, late, 0.02)
+    np.testing.assert_allclose(cell_late.lag[0], [0.01, 0.02, 0.02, 0.02, 0.02], atol=1e-12)
+    # Medians over the trials still walking: 0.04 s in (step 1) trials 0 and 2, at the end trial 0.
+    assert cell_late.lag_medians(seconds=(0.04, 1.0)) == pytest.approx(
+        [0.01, np.nan, 0.02], nan_ok=True
+    )
     # Commanded 0.5 m back, trial 0 stops 0.05 m in and backs the whole 0.5 m, onto ground
     # 0.45 m behind its start: over the forward walk's ground only 0.04 m + the 0.25 m margin.
     stall = dict(rec, x=rec["x"].copy(), cmd_vx=np.where(cmd > 0, cmd, -5.0))

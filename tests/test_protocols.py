@@ -65,6 +65,26 @@ def _walk(sched, v_f=0.5, v_b=0.5, back_fraction=1.0, dt=0.02):
     return np.cumsum(vx * dt), sched.commanded_vx(v_f, v_b)
 
 
+def test_backward_lag_against_the_distances_of_each_prefix():
+    """Entry t equals the commanded distance and the travel of the walk cut after backward step
+    t, and the turn-around's lag stays once the robot tracks the command."""
+    sched = P.Protocol("T", 0.2, 0.2).schedule(0.02)  # 10 + 10 steps
+    n_f = sched.forward_steps
+    x, cmd = _walk(sched, v_f=0.5, v_b=0.4)
+    x = x.copy()
+    x[n_f : n_f + 3] = x[n_f - 1]  # stands for 3 steps after the switch, then tracks -0.4 m/s
+    x[n_f + 3 :] = x[n_f - 1] - 0.4 * 0.02 * np.arange(1, 8)
+    lag = P.backward_lag(x, cmd, n_f)
+    for t in range(sched.total_steps - n_f):
+        cut = n_f + t + 1
+        ref = P.commanded_backward_distance(cmd[:cut], n_f) - P.backward_travel(x[:cut], n_f)
+        assert lag[t] == pytest.approx(ref, abs=1e-12)
+    np.testing.assert_allclose(lag[:3], [0.008, 0.016, 0.024], atol=1e-12)
+    np.testing.assert_allclose(lag[3:], 0.024, atol=1e-12)  # tracking keeps the lag it had
+    both = P.backward_lag(np.stack([x, x - 1.0]), cmd, n_f)  # batched, a [T] command broadcast
+    np.testing.assert_allclose(both, np.stack([lag, lag]), atol=1e-12)
+
+
 def test_success_on_crafted_trajectories():
     sched = P.Protocol("T", 1.0, 1.0).schedule(0.02)  # 50 + 50 steps
     T, n_f = sched.total_steps, sched.forward_steps
