@@ -342,16 +342,21 @@ class Cell:
         self, seconds: Sequence[float] = LAG_AT_S, dt: float = P.CONTROL_DT
     ) -> list[float]:
         """Median backward lag (m) over the trials still walking `seconds` after the switch,
-        then at the phase's last step (the survivors'); NaN past the phase or with none left."""
+        then at the phase's last step over the survivors (a trial that falls on that step has
+        not survived); NaN past the phase or with none left."""
         if self.lag is None:
             return [float("nan")] * (len(seconds) + 1)
-        steps = [round(t / dt) - 1 for t in seconds] + [self.lag.shape[1] - 1]
-        out = []
-        for k in steps:
-            col = self.lag[:, k] if 0 <= k < self.lag.shape[1] else np.array([np.nan])
-            ok = col[np.isfinite(col)]
-            out.append(float(np.median(ok)) if ok.size else float("nan"))
-        return out
+        n_b = self.lag.shape[1]
+        survived = ~self.fell_forward & ~self.fell_backward
+        # Entry k is the lag after k + 1 backward steps, so t seconds is entry t / dt - 1.
+        cols = [
+            self.lag[:, k] if 0 <= (k := round(t / dt) - 1) < n_b else np.array([np.nan])
+            for t in seconds
+        ] + [np.where(survived, self.lag[:, -1], np.nan)]
+        return [
+            float(np.median(c[np.isfinite(c)])) if np.isfinite(c).any() else float("nan")
+            for c in cols
+        ]
 
     def mean_backward_fraction(self) -> float:
         """Mean backward travel / commanded distance over the trials that reached the switch."""
@@ -855,6 +860,12 @@ def _fmt_where(cell: Cell) -> str:
     )
 
 
+def _from_switch(lag: np.ndarray) -> np.ndarray:
+    """[N, T_b] lag -> [N, T_b + 1] with the switch's 0 in front (NaN for an all-NaN trial)."""
+    start = np.where(np.isnan(lag).all(axis=1, keepdims=True), np.nan, 0.0)
+    return np.concatenate([start, lag], axis=1)
+
+
 def _fmt_lag(cell: Cell) -> str:
     return " / ".join("n/a" if math.isnan(v) else f"{v:.2f}" for v in cell.lag_medians())
 
@@ -915,7 +926,13 @@ def write_tables(
         "figure": out_dir / f"{stem}_rmse.png",
         "lag_figure": out_dir / f"{stem}_lag.png",
     }
-    lags = {(label, c.protocol.name, c.delta): c.lag for label, cells in rows for c in cells}
+    # The lag with its zero at the switch in front, so that entry k is k steps after it, as the
+    # RMSE traces' entry k is (a trial that never reached the switch stays NaN throughout).
+    lags = {
+        (label, c.protocol.name, c.delta): None if c.lag is None else _from_switch(c.lag)
+        for label, cells in rows
+        for c in cells
+    }
     has_lag = all(v is not None for v in lags.values())
     if not has_lag:
         paths.pop("lag_figure")
@@ -1060,10 +1077,9 @@ def write_tables(
     }
     traces.update(
         {
-            f"lag/{label}/{c.protocol.name}/{c.delta:g}": P.mean_trace(c.lag)
-            for label, cells in rows
-            for c in cells
-            if c.lag is not None
+            f"lag/{label}/{name}/{delta:g}": P.mean_trace(lag)
+            for (label, name, delta), lag in lags.items()
+            if lag is not None
         }
     )
     np.savez_compressed(paths["traces"], **traces)

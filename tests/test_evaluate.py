@@ -233,6 +233,9 @@ def test_main_writes_the_promised_files_side_by_side(tiny_run_dir, tmp_path, mon
         assert float(r["lag_end_m"]) == pytest.approx(ref, abs=1e-4) and r["lag_1s_m"] == "nan"
     assert (out / "comparison_lag.png").stat().st_size > 0
     traces = np.load(out / "comparison_traces.npz")
+    # Its trace starts at the switch's 0 (entry k is k steps after it, as the RMSE's is).
+    lag_trace = traces["lag/deltanet (run)/P1/0.2"]
+    assert lag_trace.shape == (11,) and lag_trace[0] == 0.0
     assert {k.startswith("lag/") for k in traces.files} == {True, False}
     assert "Where the walk back loses its distance" in md and "comparison_lag.png" in md
     assert (out / "comparison_rmse.png").stat().st_size > 0
@@ -549,10 +552,21 @@ def test_where_trials_fail_from_records():
     late["x"][0, 5:] = np.concatenate([[0.05, 0.05], 0.05 - 0.01 * np.arange(1, 4)])
     cell_late = E.cell_from_records(protocol, 0.2, sched, late, 0.02)
     np.testing.assert_allclose(cell_late.lag[0], [0.01, 0.02, 0.02, 0.02, 0.02], atol=1e-12)
-    # Medians over the trials still walking: 0.04 s in (step 1) trials 0 and 2, at the end trial 0.
-    assert cell_late.lag_medians(seconds=(0.04, 1.0)) == pytest.approx(
-        [0.01, np.nan, 0.02], nan_ok=True
-    )
+    # Medians over the trials still walking: 0.02 s in (after the first backward step) trials 0
+    # and 2 (0.01, 0), 0.04 s in the same (0.02, 0); at the end the survivor, trial 0, alone.
+    medians = cell_late.lag_medians(seconds=(0.02, 0.04, 1.0))
+    assert medians == pytest.approx([0.005, 0.01, np.nan, 0.02], nan_ok=True)
+    # A trial that falls on the last step has not survived: trial 2 tracking to step 9 and
+    # falling there leaves trial 0's 0.02 as the end median (with trial 2's 0 it would be 0.01).
+    fell_last = np.zeros((3, 10), bool)
+    fell_last[1, 2] = fell_last[2, 9] = True
+    on_last = dict(late, x=late["x"].copy(), terminated=fell_last, cause=fell_last.astype(int) * 2)
+    on_last["x"][2] = on_last["x"][1]  # trial 1's x: the tracking walk
+    before = np.pad(fell_last[:, :-1], ((0, 0), (1, 0)))  # a fall ends the steps after it
+    on_last["alive"] = ~np.maximum.accumulate(before, axis=1)
+    cell_last = E.cell_from_records(protocol, 0.2, sched, on_last, 0.02)
+    assert np.isfinite(cell_last.lag[2, -1])
+    assert cell_last.lag_medians(seconds=())[-1] == pytest.approx(0.02, abs=1e-12)
     # Commanded 0.5 m back, trial 0 stops 0.05 m in and backs the whole 0.5 m, onto ground
     # 0.45 m behind its start: over the forward walk's ground only 0.04 m + the 0.25 m margin.
     stall = dict(rec, x=rec["x"].copy(), cmd_vx=np.where(cmd > 0, cmd, -5.0))
